@@ -298,7 +298,7 @@ def build_free_body(n_samples: int = 256, seed: int = 0, progress=print) -> dict
                                                      if f"toe{k}-{q}.{S_}" in labels]))[0]
             feat[f"{P}{toe}"] = int(tv[np.argmax(mean[tv, 2])])
         foot = np.nonzero(dom == I[f"{side}_ankle"])[0]
-        low = foot[mean[foot, 1] < mean[foot, 1].min() + 0.03]
+        low = foot[mean[foot, 1] < mean[foot, 1].min() + 0.006]  # on the sole, most backward
         feat[f"{P}Heel"] = int(low[np.argmin(mean[low, 2])])
 
     # permutation: new index -> old index, with each feature at smplx's id

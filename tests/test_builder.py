@@ -1,0 +1,27 @@
+"""The free-body builder runs from anny and gives a body with the same conventions."""
+import numpy as np
+import pytest
+import torch
+
+from diffgrasp_core.body.model import BodyModel, read_model_file
+
+from .conftest import FREE_BODY
+
+
+def test_builder_small_run_matches_the_committed_body(tmp_path):
+    pytest.importorskip("anny")
+    from diffgrasp_core.body.free_body import write_free_body
+
+    out = write_free_body(tmp_path / "smplx" / "SMPLX_NEUTRAL.npz", n_samples=48, seed=1, progress=lambda *a: None)
+    data = read_model_file(out)
+    ref = read_model_file(FREE_BODY)
+    assert data.v_template.shape == ref.v_template.shape
+    assert np.array_equal(data.faces, ref.faces)  # same topology and vertex order
+    assert np.abs(data.v_template - ref.v_template).max() < 0.03  # another sample of the same population
+    assert np.abs(data.J_regressor @ data.v_template - ref.J_regressor @ ref.v_template).max() < 0.03
+    assert data.info["n_samples"] == 48 and data.info["pca_explained_10"] > 0.99
+    body = BodyModel(data, dtype=torch.float64)
+    b = torch.zeros(1, 10, dtype=torch.float64)
+    b[0, 0] = 2
+    tall = body(torch.eye(3, dtype=torch.float64).expand(1, 55, 3, 3), b, vertices="all").vertices[0]
+    assert tall[:, 1].max() - tall[:, 1].min() > data.v_template[:, 1].max() - data.v_template[:, 1].min() + 0.05

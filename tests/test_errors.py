@@ -1,0 +1,93 @@
+"""Bad body inputs give one clear line naming the file, what is wrong and what to do."""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from diffgrasp_core.body.model import BodyModelError, find_model_file, load_body_model, read_model_file
+from diffgrasp_core.cli import main
+
+from .conftest import FREE_BODY, REPO
+
+
+def test_missing_folder(tmp_path):
+    with pytest.raises(BodyModelError, match="does not exist.*SMPLX_NEUTRAL.npz"):
+        find_model_file(tmp_path / "nope")
+
+
+def test_folder_without_file(tmp_path):
+    with pytest.raises(BodyModelError, match=r"no SMPLX_MALE.npz in .*smplx/SMPLX_MALE.npz"):
+        find_model_file(tmp_path, gender="male")
+
+
+def test_free_body_has_no_gender_hint():
+    with pytest.raises(BodyModelError, match="only the neutral body"):
+        find_model_file(FREE_BODY.parents[1], gender="female")
+
+
+def test_unknown_gender():
+    with pytest.raises(BodyModelError, match="unknown gender 'robot'"):
+        find_model_file(None, gender="robot")
+
+
+def test_env_var_folder(tmp_path, monkeypatch):
+    (tmp_path / "smplx").mkdir()
+    (tmp_path / "smplx" / "SMPLX_NEUTRAL.npz").write_bytes(FREE_BODY.read_bytes())
+    monkeypatch.setenv("DIFFGRASP_SMPLX_DIR", str(tmp_path))
+    assert find_model_file() == tmp_path / "smplx" / "SMPLX_NEUTRAL.npz"
+    monkeypatch.setenv("DIFFGRASP_SMPLX_DIR", str(tmp_path / "missing"))
+    with pytest.raises(BodyModelError, match=r"\$DIFFGRASP_SMPLX_DIR"):
+        find_model_file()
+
+
+def test_corrupt_npz(tmp_path):
+    bad = tmp_path / "SMPLX_NEUTRAL.npz"
+    bad.write_bytes(FREE_BODY.read_bytes()[:5000])
+    with pytest.raises(BodyModelError, match=f"{bad}.*not a readable .npz"):
+        read_model_file(bad)
+    bad.write_text("hello")
+    with pytest.raises(BodyModelError, match="not a readable"):
+        load_body_model(tmp_path)
+
+
+def test_missing_keys_and_bad_shapes(tmp_path):
+    arrays = dict(np.load(FREE_BODY))
+    p = tmp_path / "SMPLX_NEUTRAL.npz"
+    np.savez(p, **{k: v for k, v in arrays.items() if k not in ("weights", "J_regressor")})
+    with pytest.raises(BodyModelError, match="missing key.*J_regressor, weights"):
+        read_model_file(p)
+    np.savez(p, **{**arrays, "kintree_table": arrays["kintree_table"][:, :52]})
+    with pytest.raises(BodyModelError, match="only SMPL-X models"):
+        read_model_file(p)
+    np.savez(p, **{**arrays, "weights": arrays["weights"][:-1]})
+    with pytest.raises(BodyModelError, match="weights has shape"):
+        read_model_file(p)
+
+
+def test_pickle_files_are_refused(tmp_path):
+    p = tmp_path / "SMPLX_NEUTRAL.pkl"
+    p.write_bytes(b"\x80\x04N.")
+    with pytest.raises(BodyModelError, match="not read.*npz"):
+        read_model_file(p)
+
+
+def test_object_arrays_are_never_unpickled(tmp_path):
+    """Real SMPL-X npz files hold object arrays we do not need; reading must not touch them."""
+    arrays = dict(np.load(FREE_BODY))
+    arrays["part2num"] = np.array([{"a": 1}], dtype=object)
+    p = tmp_path / "SMPLX_NEUTRAL.npz"
+    np.savez(p, **arrays)
+    assert read_model_file(p).num_vertices == arrays["v_template"].shape[0]
+
+
+def test_cli_prints_one_line(tmp_path, capsys):
+    assert main(["body-picture", "--body", str(tmp_path / "nothing"), "--out", str(tmp_path / "x.png")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: body model folder") and "\n" not in err
+
+
+def test_core_does_not_import_bpy():
+    code = ("import sys, diffgrasp_core, diffgrasp_core.body, diffgrasp_core.rotations, diffgrasp_core.cli, "
+            "diffgrasp_core.body.free_body, diffgrasp_core.viz; assert 'bpy' not in sys.modules, 'bpy imported'")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)
