@@ -1,0 +1,124 @@
+"""The DiffGrasp network: condition encoder + transformer-decoder denoiser predicting x0.
+
+It knows nothing of noise schedules (scheduler.py does): it maps (x_n, n, conditions) -> x0_hat.
+Conditions per frame t: W_t (object motion), V_t (BPS), S_id (identity, per clip, repeated per
+frame). Each part has its own MLP to ``cond_dim`` (256 as the paper), plus a part-wise
+positional code PE^p and a frame-wise code PE^f, giving 3 tokens per frame (3T tokens), encoded
+by a transformer encoder. The denoiser embeds the noisy motion tokens (+ PE^f + the diffusion
+step's embedding), self-attends over the T frames and cross-attends to the encoded conditions.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from .representation import ID_DIM, MOTION_DIM, OBJ_DIM
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    frames: int = 30
+    motion_dim: int = MOTION_DIM
+    obj_dim: int = OBJ_DIM
+    n_basis: int = 1024
+    id_dim: int = ID_DIM
+    cond_dim: int = 256  # the condition MLPs' output (paper: 256)
+    d_model: int = 256
+    heads: int = 4
+    ff: int = 512
+    enc_layers: int = 4
+    dec_layers: int = 4
+    dropout: float = 0.1
+    part_pe: bool = True  # PE^p, switchable for the paper's ablation
+    max_steps: int = 1000  # diffusion steps the step embedding is built for
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=1, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "NetworkConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown network config option(s): {', '.join(sorted(unknown))}")
+        return cls(**d)
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> "NetworkConfig":
+        if name not in PRESETS:
+            raise ValueError(f"unknown preset {name!r}: use one of {', '.join(PRESETS)}")
+        return dataclasses.replace(PRESETS[name], **overrides)
+
+
+PRESETS = {
+    # the authors' release: d 512, 8 heads, ff 1024, 8 + 8 layers
+    "paper": NetworkConfig(d_model=512, heads=8, ff=1024, enc_layers=8, dec_layers=8),
+    # for CPU training
+    "small": NetworkConfig(d_model=256, heads=4, ff=512, enc_layers=4, dec_layers=4),
+    # for tests
+    "tiny": NetworkConfig(d_model=64, heads=2, ff=128, enc_layers=1, dec_layers=1, cond_dim=64, dropout=0.0),
+}
+
+
+def sinusoidal(positions: torch.Tensor, dim: int) -> torch.Tensor:
+    """(...,) positions -> (..., dim) sin/cos codes (Vaswani et al.)."""
+    half = dim // 2
+    freq = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32, device=positions.device) / half)
+    a = positions.float()[..., None] * freq
+    return torch.cat([a.sin(), a.cos()], -1)
+
+
+def _mlp(i: int, h: int, o: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(i, h), nn.SiLU(), nn.Linear(h, o))
+
+
+class DiffGraspNet(nn.Module):
+    def __init__(self, cfg: NetworkConfig):
+        super().__init__()
+        self.cfg = cfg
+        c, d = cfg.cond_dim, cfg.d_model
+        self.obj_mlp = _mlp(cfg.obj_dim, c, c)
+        self.bps_mlp = nn.Sequential(nn.Linear(cfg.n_basis * 3, 2 * c), nn.SiLU(), nn.Linear(2 * c, c))
+        self.id_mlp = _mlp(cfg.id_dim, c, c)
+        self.part_pe = nn.Parameter(torch.randn(3, c) * 0.02) if cfg.part_pe else None
+        self.register_buffer("frame_pe_c", sinusoidal(torch.arange(cfg.frames), c), persistent=False)
+        self.cond_proj = nn.Linear(c, d)
+        enc = nn.TransformerEncoderLayer(d, cfg.heads, cfg.ff, cfg.dropout, activation="gelu", batch_first=True, norm_first=True)
+        self.encoder = nn.TransformerEncoder(enc, cfg.enc_layers, enable_nested_tensor=False)
+        self.motion_in = nn.Linear(cfg.motion_dim, d)
+        self.register_buffer("frame_pe_d", sinusoidal(torch.arange(cfg.frames), d), persistent=False)
+        self.step_mlp = _mlp(d, d, d)
+        dec = nn.TransformerDecoderLayer(d, cfg.heads, cfg.ff, cfg.dropout, activation="gelu", batch_first=True, norm_first=True)
+        self.decoder = nn.TransformerDecoder(dec, cfg.dec_layers)
+        self.out_norm = nn.LayerNorm(d)
+        self.motion_out = nn.Linear(d, cfg.motion_dim)
+
+    def encode(self, obj: torch.Tensor, bps: torch.Tensor, ident: torch.Tensor) -> torch.Tensor:
+        """obj (B, T, OBJ_DIM), bps (B, T, n_basis, 3), ident (B, ID_DIM), all normalised
+        -> memory (B, 3T, d_model). Run once per sample; the denoiser reuses it every step."""
+        B, T = obj.shape[:2]
+        parts = [self.obj_mlp(obj), self.bps_mlp(bps.flatten(-2)), self.id_mlp(ident)[:, None].expand(B, T, -1)]
+        tokens = torch.stack(parts, 2)  # (B, T, 3, c)
+        if self.part_pe is not None:
+            tokens = tokens + self.part_pe
+        tokens = tokens + self.frame_pe_c[:T, None, :]
+        return self.encoder(self.cond_proj(tokens.reshape(B, T * 3, -1)))
+
+    def denoise(self, x_n: torch.Tensor, n: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+        """x_n (B, T, MOTION_DIM) noisy normalised motion, n (B,) diffusion steps,
+        memory (B, 3T, d) -> x0_hat (B, T, MOTION_DIM)."""
+        T = x_n.shape[1]
+        h = self.motion_in(x_n) + self.frame_pe_d[:T] + self.step_mlp(sinusoidal(n, self.cfg.d_model))[:, None]
+        return self.motion_out(self.out_norm(self.decoder(h, memory)))
+
+    def forward(self, x_n, n, obj, bps, ident):
+        return self.denoise(x_n, n, self.encode(obj, bps, ident))
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
