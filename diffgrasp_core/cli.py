@@ -7,6 +7,9 @@ import time
 from pathlib import Path
 
 from .body.model import BodyModelError
+from .checkpoint import CheckpointError
+from .data.clips import DataError
+from .geometry import GeometryError
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -42,6 +45,20 @@ def _cmd_build_body(args) -> int:
     return 0
 
 
+def _cmd_train(args) -> int:
+    from .train import config_from_args, train
+
+    train(config_from_args(args))
+    return 0
+
+
+def _cmd_fixture(args) -> int:
+    from .data.fixture import write_fixture_dataset
+
+    print(f"wrote {write_fixture_dataset(args.out, n_clips=args.clips, frames=args.frames)}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="diffgrasp", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -67,6 +84,18 @@ def build_parser() -> argparse.ArgumentParser:
     bb.add_argument("--samples", type=int, default=256, help="phenotype samples for the shape PCA")
     bb.add_argument("--seed", type=int, default=0)
     bb.set_defaults(func=_cmd_build_body)
+
+    from .train import add_train_args
+
+    tr = sub.add_parser("train", help="train a model (resumable; torchrun for several processes)")
+    add_train_args(tr)
+    tr.set_defaults(func=_cmd_train)
+
+    fx = sub.add_parser("make-fixture", help="write the tiny test dataset (a body carrying a box)")
+    fx.add_argument("--out", required=True)
+    fx.add_argument("--clips", type=int, default=4)
+    fx.add_argument("--frames", type=int, default=40)
+    fx.set_defaults(func=_cmd_fixture)
     return p
 
 
@@ -74,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except BodyModelError as e:
+    except (BodyModelError, CheckpointError, DataError, GeometryError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 

@@ -1,0 +1,1 @@
+"""Training data: the clip format on disk, windowed datasets, the fixture generator."""

@@ -1,0 +1,128 @@
+"""Windowed training data: clips -> 30-frame windows in the canonical frame, with conditions.
+
+Per window (all float32 torch tensors, un-normalised; the trainer normalises):
+  motion (T, 339), obj (T, 12) W_t, bps (T, n_basis, 3) V_t, ident (13,) S_id, contact (T, 2),
+  betas (10,), joints (T, 55, 3) true posed joints, object_index () into ``sdf_bank``.
+BPS is computed here (worker processes), never stored. SDF grids are computed once per object
+and cached on disk (``cache_dir``).
+"""
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..body.model import BodyModel, load_body_model
+from ..geometry import ObjectGeometry, bps_encode, load_object, make_bps_basis
+from ..representation import (WRISTS, CanonicalFrame, identity_condition, object_condition, pack_motion)
+from ..rotations import axis_angle_to_matrix
+from .clips import Clip, DataError, read_dataset, resample_clip
+
+FPS = 15.0
+DEFAULT_CACHE = Path(__file__).resolve().parents[2] / ".cache" / "diffgrasp"
+
+
+def contact_labels(body: BodyModel, clip: Clip, geom: ObjectGeometry, threshold: float = 0.01,
+                   chunk: int = 64) -> np.ndarray:
+    """(T, 2) per hand: min signed distance of the hand's vertices to the object < threshold."""
+    out = np.zeros((clip.frames, 2), bool)
+    betas = torch.as_tensor(clip.betas)[None]
+    for s in range(0, clip.frames, chunk):
+        sl = slice(s, min(s + chunk, clip.frames))
+        rm = axis_angle_to_matrix(torch.as_tensor(clip.poses[sl]))
+        for h, name in enumerate(("left_hand", "right_hand")):
+            with torch.no_grad():
+                v = body(rm, betas, torch.as_tensor(clip.transl[sl]), vertices=name).vertices.numpy()
+            local = np.einsum("tji,tvj->tvi", clip.obj_rot[sl], v - clip.obj_transl[sl, None])
+            d = geom.exact_sdf(local.reshape(-1, 3)).reshape(v.shape[:2])
+            out[sl, h] = d.min(1) < threshold
+    return out
+
+
+class WindowDataset(torch.utils.data.Dataset):
+    def __init__(self, root: str | Path, split: str = "train", window: int = 30, stride: int = 15,
+                 body: BodyModel | None = None, basis: np.ndarray | None = None, contact_threshold: float = 0.01,
+                 sdf_resolution: int = 64, cache_dir: str | Path | None = None, canonical_facing: bool = True):
+        self.index = read_dataset(root)
+        if split not in self.index.split:
+            raise DataError(f"{root}: no split {split!r} (has {', '.join(self.index.split)})")
+        self.window, self.stride = window, stride
+        self.body = body if body is not None else load_body_model()
+        self.basis = make_bps_basis() if basis is None else np.asarray(basis, np.float32)
+        self.canonical_facing = canonical_facing
+        self.cache_dir = Path(cache_dir) if cache_dir else DEFAULT_CACHE
+        self.clips = [resample_clip(Clip.load(self.index.clips[c]), FPS) for c in self.index.split[split]]
+        self.object_ids = sorted({c.object_id for c in self.clips})
+        self.objects = {o: load_object(self.index.object_path(o), name=o) for o in self.object_ids}
+        for c in self.clips:
+            if c.contact is None:
+                c.contact = contact_labels(self.body, c, self.objects[c.object_id], contact_threshold)
+        self.windows = [(i, s) for i, c in enumerate(self.clips) for s in range(0, c.frames - window + 1, stride)]
+        if not self.windows:
+            raise DataError(f"{root}: split {split!r} has no clip of at least {window} frames at {FPS:g} Hz")
+        self._sdf_resolution = sdf_resolution
+        self._sdf_bank = None
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    @property
+    def subjects(self) -> list[str]:
+        return sorted({c.subject for c in self.clips})
+
+    def sdf_bank(self):
+        """(values (n_obj, R, R, R), lo (n_obj, 3), hi (n_obj, 3)), disk-cached per mesh."""
+        if self._sdf_bank is None:
+            vals, los, his = [], [], []
+            self.cache_dir.mkdir(parents=True, exist_ok=True)
+            for o in self.object_ids:
+                g = self.objects[o]
+                h = hashlib.sha1(g.vertices.tobytes() + g.faces.tobytes() + str(self._sdf_resolution).encode()).hexdigest()[:16]
+                f = self.cache_dir / f"sdf_{o}_{h}.npz"
+                if f.is_file():
+                    z = np.load(f)
+                    v, lo, hi = z["values"], z["lo"], z["hi"]
+                else:
+                    grid = g.sdf_grid(self._sdf_resolution)
+                    v, lo, hi = grid.values.numpy(), grid.lo.numpy(), grid.hi.numpy()
+                    np.savez(f, values=v, lo=lo, hi=hi)
+                vals.append(torch.as_tensor(v))
+                los.append(torch.as_tensor(lo))
+                his.append(torch.as_tensor(hi))
+            self._sdf_bank = (torch.stack(vals), torch.stack(los), torch.stack(his))
+        return self._sdf_bank
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        ci, s = self.windows[i]
+        c = self.clips[ci]
+        sl = slice(s, s + self.window)
+        geom = self.objects[c.object_id]
+        betas = torch.as_tensor(c.betas)
+        rm = axis_angle_to_matrix(torch.as_tensor(c.poses[sl]))
+        transl = torch.as_tensor(c.transl[sl])
+        J0 = self.body.rest_joints(betas)[0]
+        pelvis0 = J0 + transl[0]  # the pelvis joint in the world (smplx: orientation turns about it)
+        cf = CanonicalFrame.facing(rm[0, 0], pelvis0)
+        if not self.canonical_facing:
+            cf = CanonicalFrame(0.0, cf.offset)
+        go, tr = cf.body(rm[:, 0], transl, J0)
+        rm = torch.cat([go[:, None], rm[:, 1:]], 1)
+        orot = cf.rotations(torch.as_tensor(c.obj_rot[sl]))
+        otr = cf.points(torch.as_tensor(c.obj_transl[sl]))
+        W = object_condition(orot, otr, torch.as_tensor(geom.centroid, dtype=torch.float32))
+        with torch.no_grad():
+            joints = self.body(rm, betas, tr).joints
+        kappa = joints[:, list(WRISTS)] - W[:, None, 0:3]
+        bps = bps_encode(geom, self.basis, orot.numpy(), otr.numpy(), workers=1)
+        return {
+            "motion": pack_motion(tr, rm, kappa).float(),
+            "obj": W.float(),
+            "bps": torch.as_tensor(bps),
+            "ident": identity_condition(c.betas, c.gender),
+            "contact": torch.as_tensor(c.contact[sl].astype(np.float32)),
+            "betas": betas.float(),
+            "joints": joints.float(),
+            "object_index": torch.tensor(self.object_ids.index(c.object_id)),
+        }

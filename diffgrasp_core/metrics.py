@@ -1,0 +1,157 @@
+"""Metrics: the paper's eight (Table 1) and ground-truth-free plausibility metrics.
+
+Inputs are plain arrays (numpy, metres, world z-up) of one motion:
+  joints (T, 55, 3), vertices (T, V, 3) (full mesh), hand vertex ids per hand, the object's
+  ObjectGeometry and its poses obj_rot (T, 3, 3), obj_transl (T, 3); fps.
+Definitions (our reading of the paper where it is terse):
+- hands_jpe / mpjpe / mpvpe (cm): mean Euclidean error of the 2 x 16 hand joints (wrist + 15
+  finger joints) / all 55 joints / all vertices.
+- foot_sliding (cm per frame): horizontal motion of the ankle and foot joints between frames
+  while they are within 5 cm of the floor, weighted by (2 - 2^(h / 5 cm)) (as HuMoR/OMOMO).
+- collision_pct / collision_depth (cm): share of (frame, hand vertex) pairs inside the object
+  deeper than 5 mm, and the mean depth of those (0 if none). The paper's "inside and the
+  distance below 5 mm" is read as a 5 mm tolerance.
+- contact_f1: per frame and hand, "in contact" = some hand vertex within 5 mm of the surface
+  (signed distance < 5 mm), prediction vs ground truth; F1 over all (frame, hand) pairs.
+- contact_dist (cm): mean over the ground truth's contact (frame, hand) pairs of the predicted
+  hand's smallest distance to the surface (0 when touching or inside).
+Plausibility (no ground truth): hand penetration (mm, mean and 95th percentile of the deepest
+hand vertex per frame and hand, over pairs near the object), support ratio, in-grasp sliding
+(mm/s), foot skating (cm/frame, as above), floor penetration (mm), body-object penetration
+(mm, non-hand vertices), jerk (m/s^3).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .body import smplx_format as fmt
+from .geometry import ObjectGeometry
+
+HAND_JOINT_IDS = [fmt.LEFT_WRIST, *fmt.LEFT_HAND_JOINTS, fmt.RIGHT_WRIST, *fmt.RIGHT_HAND_JOINTS]
+FOOT_JOINT_IDS = [7, 8, 10, 11]
+CONTACT_MM = 5.0
+
+
+@dataclass
+class MotionGeometry:
+    """One motion's geometry for the metrics."""
+    joints: np.ndarray  # (T, 55, 3)
+    vertices: np.ndarray  # (T, V, 3)
+    hand_ids: tuple  # (left ids, right ids) vertex indices
+    obj: ObjectGeometry
+    obj_rot: np.ndarray  # (T, 3, 3)
+    obj_transl: np.ndarray  # (T, 3)
+    fps: float = 15.0
+
+    def to_object(self, pts: np.ndarray) -> np.ndarray:
+        """World points (T, K, 3) -> object frame."""
+        return np.einsum("tji,tkj->tki", self.obj_rot, pts - self.obj_transl[:, None])
+
+    def hand_sdf(self) -> list[np.ndarray]:
+        """Signed distance of each hand's vertices, [(T, nL), (T, nR)] (cached)."""
+        if not hasattr(self, "_hand_sdf"):
+            out = []
+            for ids in self.hand_ids:
+                local = self.to_object(self.vertices[:, ids])
+                out.append(self.obj.exact_sdf(local.reshape(-1, 3)).reshape(local.shape[:2]))
+            self._hand_sdf = out
+        return self._hand_sdf
+
+
+def _f1(pred: np.ndarray, true: np.ndarray) -> float:
+    tp = float(np.sum(pred & true))
+    fp = float(np.sum(pred & ~true))
+    fn = float(np.sum(~pred & true))
+    if tp + fp + fn == 0:
+        return 1.0  # nothing to find and nothing claimed
+    return 2 * tp / (2 * tp + fp + fn)
+
+
+def contact_flags(m: MotionGeometry, mm: float = CONTACT_MM) -> np.ndarray:
+    """(T, 2) bool: some hand vertex within ``mm`` of the surface."""
+    return np.stack([d.min(1) < mm / 1000 for d in m.hand_sdf()], 1)
+
+
+def foot_sliding(joints: np.ndarray, height: float = 0.05) -> float:
+    """cm per frame (see module doc)."""
+    f = joints[:, FOOT_JOINT_IDS]
+    if len(f) < 2:
+        return 0.0
+    h = f[1:, :, 2]
+    v = np.linalg.norm(f[1:, :, :2] - f[:-1, :, :2], axis=-1)
+    w = np.clip(2 - 2 ** (np.maximum(h, 0) / height), 0, 1)
+    return float((v * w).mean() * 100)
+
+
+def paper_metrics(pred: MotionGeometry, true: MotionGeometry) -> dict[str, float]:
+    """The eight metrics of the paper's Table 1 (units as there: cm, %, F1)."""
+    out = {
+        "hands_jpe": float(np.linalg.norm(pred.joints[:, HAND_JOINT_IDS] - true.joints[:, HAND_JOINT_IDS], axis=-1).mean() * 100),
+        "mpjpe": float(np.linalg.norm(pred.joints - true.joints, axis=-1).mean() * 100),
+        "mpvpe": float(np.linalg.norm(pred.vertices - true.vertices, axis=-1).mean() * 100),
+        "foot_sliding": foot_sliding(pred.joints),
+    }
+    sd = np.concatenate(pred.hand_sdf(), 1)  # (T, n)
+    coll = sd < -CONTACT_MM / 1000
+    out["collision_pct"] = float(coll.mean() * 100)
+    out["collision_depth"] = float((-sd[coll]).mean() * 100) if coll.any() else 0.0
+    pc, tc = contact_flags(pred), contact_flags(true)
+    out["contact_f1"] = _f1(pc, tc)
+    dmin = np.stack([np.maximum(d.min(1), 0) for d in pred.hand_sdf()], 1)  # (T, 2)
+    out["contact_dist"] = float(dmin[tc].mean() * 100) if tc.any() else 0.0
+    return out
+
+
+def plausibility_metrics(m: MotionGeometry, body_ids_no_hands: np.ndarray | None = None,
+                         support_mm: float = 15.0) -> dict[str, float]:
+    """Ground-truth-free checks of one motion (see module doc)."""
+    T = m.joints.shape[0]
+    sds = m.hand_sdf()
+    deepest = np.stack([np.maximum(-d.min(1), 0) for d in sds], 1) * 1000  # (T, 2) mm
+    near = np.stack([d.min(1) < 0.02 for d in sds], 1)
+    pen = deepest[near] if near.any() else np.zeros(1)
+    # support: frames where the object moves or is above its rest height need a hand within support_mm
+    c = m.obj_transl
+    moving = np.zeros(T, bool)
+    if T > 1:
+        step = np.linalg.norm(np.diff(c, axis=0), axis=1) > 1e-4
+        rot_step = np.abs(np.einsum("tii->t", np.einsum("tij,tkj->tik", m.obj_rot[1:], m.obj_rot[:-1])) - 3) > 1e-5
+        moving[1:] = step | rot_step
+        moving[:-1] |= moving[1:]
+    rest_z = c[:, 2].min()
+    lifted = c[:, 2] > rest_z + 0.01
+    need = moving | lifted
+    held = np.stack([d.min(1) < support_mm / 1000 for d in sds], 1).any(1)
+    support = float(held[need].mean()) if need.any() else 1.0
+    # in-grasp sliding: contact vertices' motion in the object frame between consecutive contact frames
+    slides = []
+    for ids, d in zip(m.hand_ids, sds):
+        local = m.to_object(m.vertices[:, ids])
+        touch = d < CONTACT_MM / 1000
+        both = touch[1:] & touch[:-1]
+        if both.any():
+            disp = np.linalg.norm(local[1:] - local[:-1], axis=-1)[both]
+            slides.append(disp)
+    sliding = float(np.concatenate(slides).mean() * 1000 * m.fps) if slides else 0.0
+    floor = float(np.maximum(-m.vertices[:, :, 2].min(1), 0).mean() * 1000)
+    body_pen = 0.0
+    if body_ids_no_hands is not None and len(body_ids_no_hands):
+        local = m.to_object(m.vertices[:, body_ids_no_hands])
+        d = m.obj.exact_sdf(local.reshape(-1, 3)).reshape(local.shape[:2])
+        body_pen = float(np.maximum(-d.min(1), 0).mean() * 1000)
+    jerk = 0.0
+    if T >= 4:
+        j3 = np.diff(m.joints, n=3, axis=0) * m.fps**3
+        jerk = float(np.linalg.norm(j3, axis=-1).mean())
+    return {
+        "hand_penetration_mean_mm": float(pen.mean()),
+        "hand_penetration_p95_mm": float(np.percentile(pen, 95)),
+        "support_ratio": support,
+        "in_grasp_sliding_mm_s": sliding,
+        "foot_skating": foot_sliding(m.joints),
+        "floor_penetration_mm": floor,
+        "body_object_penetration_mm": body_pen,
+        "jerk": jerk,
+    }

@@ -1,0 +1,270 @@
+"""Training: ``python -m diffgrasp_core train --data DIR --config small --out DIR``.
+
+Single process on CPU or GPU, or several through ``torchrun`` (DistributedDataParallel; gloo on
+CPU, nccl on GPU). Resumable: ``OUT/checkpoint/`` holds weights, optimiser state and the step
+(safetensors + JSON); rerunning the same command continues from it. ``OUT`` itself always holds
+the latest released-format model (config.json, model.safetensors, stats.safetensors) and
+``train_log.jsonl`` (one line of losses per log interval).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .checkpoint import save_model
+from .losses import LossConfig, diffgrasp_losses
+from .network import DiffGraspNet, NetworkConfig
+from .representation import NormStats
+from .scheduler import DDPMScheduler
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    data: str
+    out: str
+    preset: str = "small"
+    steps: int = 30000
+    batch: int = 32
+    lr: float = 1e-4
+    seed: int = 0
+    workers: int = 2
+    log_every: int = 50
+    ckpt_every: int = 500
+    val_every: int = 1000
+    val_windows: int = 64
+    stats_windows: int = 2000
+    window: int = 30
+    stride: int = 15
+    contact_threshold: float = 0.01
+    grad_clip: float = 1.0
+    bf16: bool = True  # autocast the network in bfloat16 on CPU (faster there); fp32 losses
+    body: str | None = None  # SMPL-X folder; None = the bundled free body
+    loss: LossConfig = LossConfig()
+    net_overrides: dict | None = None
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        return d
+
+
+def _dist():
+    ws = int(os.environ.get("WORLD_SIZE", "1"))
+    if ws > 1 and not torch.distributed.is_initialized():
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        torch.distributed.init_process_group(backend)
+    rank = torch.distributed.get_rank() if ws > 1 else 0
+    return ws, rank
+
+
+def _to(batch: dict, device) -> dict:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def compute_stats(ds, n: int, seed: int) -> NormStats:
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(len(ds), size=min(n, len(ds)), replace=False)
+    motions, objs, bps = [], [], []
+    for i in idx:
+        it = ds[int(i)]
+        motions.append(it["motion"])
+        objs.append(it["obj"])
+        bps.append(it["bps"].reshape(-1, 3)[:: 37])
+    return NormStats.compute(torch.cat(motions), torch.cat(objs), torch.cat(bps))
+
+
+def _save_ckpt(folder: Path, net, opt, step: int, extra: dict) -> None:
+    from safetensors.torch import save_file
+
+    tmp = folder.with_name(folder.name + ".tmp")
+    tmp.mkdir(parents=True, exist_ok=True)
+    net = getattr(net, "module", net)
+    save_file({k: v.detach().contiguous().cpu() for k, v in net.state_dict().items()}, str(tmp / "model.safetensors"))
+    names = {id(p): n for n, p in net.named_parameters()}
+    ost = {}
+    for group in opt.param_groups:
+        for p in group["params"]:
+            s = opt.state.get(p, {})
+            for k, v in s.items():
+                ost[f"{names[id(p)]}::{k}"] = torch.as_tensor(v).detach().contiguous().cpu()
+    save_file(ost, str(tmp / "optim.safetensors"))
+    (tmp / "state.json").write_text(json.dumps({"step": step, **extra}))
+    if folder.exists():
+        import shutil
+
+        shutil.rmtree(folder)
+    tmp.rename(folder)
+
+
+def _load_ckpt(folder: Path, net, opt) -> int:
+    from safetensors.torch import load_file
+
+    net.load_state_dict(load_file(str(folder / "model.safetensors")))
+    ost = load_file(str(folder / "optim.safetensors"))
+    params = dict(net.named_parameters())
+    for key, v in ost.items():
+        name, k = key.split("::")
+        opt.state[params[name]][k] = v.to(params[name].device) if k != "step" else v
+    return int(json.loads((folder / "state.json").read_text())["step"])
+
+
+def train(cfg: TrainConfig, progress=print) -> Path:
+    from .body.model import load_body_model
+    from .data.dataset import WindowDataset
+
+    ws, rank = _dist()
+    device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
+    torch.manual_seed(cfg.seed + rank)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    say = progress if rank == 0 else (lambda *a, **k: None)
+    cfg_path = out / "train_config.json"
+    if cfg_path.exists():
+        old = json.loads(cfg_path.read_text())
+        keep = ("steps", "log_every", "ckpt_every", "val_every", "workers")
+        a = {k: v for k, v in old.items() if k not in keep}
+        b = {k: v for k, v in json.loads(json.dumps(cfg.to_dict())).items() if k not in keep}
+        if a != b:
+            raise SystemExit(f"error: {out} holds a run with other settings ({cfg_path}); use another --out")
+    elif rank == 0:
+        cfg_path.write_text(json.dumps(cfg.to_dict(), indent=1))
+
+    body = load_body_model(cfg.body).to(device)
+    net_cfg = NetworkConfig.preset(cfg.preset, frames=cfg.window, **(cfg.net_overrides or {}))
+    ds = WindowDataset(cfg.data, "train", window=cfg.window, stride=cfg.stride, body=load_body_model(cfg.body),
+                       contact_threshold=cfg.contact_threshold)
+    val = None
+    if "val" in ds.index.split:
+        val = WindowDataset(cfg.data, "val", window=cfg.window, stride=cfg.stride, body=ds.body, basis=ds.basis,
+                            contact_threshold=cfg.contact_threshold)
+    say(f"data: {len(ds)} training windows from {len(ds.clips)} clips, {len(ds.object_ids)} objects, "
+        f"{len(ds.subjects)} subjects" + (f"; {len(val)} validation windows" if val else ""))
+    stats_file = out / "stats.safetensors"
+    if stats_file.exists():
+        stats = NormStats.load(stats_file)
+    else:
+        t = time.time()
+        stats = compute_stats(ds, cfg.stats_windows, cfg.seed)
+        say(f"normalisation stats from {min(cfg.stats_windows, len(ds))} windows ({time.time() - t:.1f} s)")
+    stats = stats.to(device)
+    sdf_vals, sdf_lo, sdf_hi = (t.to(device) for t in ds.sdf_bank())
+    val_sdf = tuple(t.to(device) for t in val.sdf_bank()) if val else None
+
+    net = DiffGraspNet(net_cfg).to(device)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    step = 0
+    ck = out / "checkpoint"
+    if ck.exists():
+        step = _load_ckpt(ck, net, opt)
+        say(f"resumed from {ck} at step {step}")
+    model = torch.nn.parallel.DistributedDataParallel(net) if ws > 1 else net
+    say(f"network '{cfg.preset}': {net.num_parameters() / 1e6:.2f} M parameters, device {device}, world size {ws}")
+    sched = DDPMScheduler(net_cfg.max_steps)
+
+    gen = torch.Generator().manual_seed(cfg.seed * 1000 + rank + step)
+    sampler = torch.utils.data.RandomSampler(ds, replacement=True, num_samples=10**9, generator=gen)
+    loader = torch.utils.data.DataLoader(ds, batch_size=cfg.batch, sampler=sampler, num_workers=cfg.workers,
+                                         persistent_workers=cfg.workers > 0, drop_last=True,
+                                         worker_init_fn=lambda _: torch.set_num_threads(1))
+    log = open(out / "train_log.jsonl", "a") if rank == 0 else None
+    autocast = cfg.bf16 and device.type == "cpu"
+
+    def loss_on(batch, sdf_bank, g=None):
+        x0 = stats.norm_motion(batch["motion"])
+        B = x0.shape[0]
+        n = torch.randint(0, sched.N, (B,), generator=g, device="cpu").to(device)
+        noise = torch.randn(x0.shape, generator=g, device="cpu").to(device)
+        x_n = sched.add_noise(x0, noise, n)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+            x0_hat = model(x_n, n, stats.norm_obj(batch["obj"]), stats.norm_bps(batch["bps"]), batch["ident"])
+        oi = batch["object_index"]
+        sdf = (sdf_bank[0][oi], sdf_bank[1][oi], sdf_bank[2][oi])
+        return diffgrasp_losses(x0_hat.float(), x0, batch, stats, body, sdf, cfg.loss)
+
+    def validate():
+        net.eval()
+        g = torch.Generator().manual_seed(1234)
+        tot, cnt = {}, 0
+        with torch.no_grad():
+            for s in range(0, min(cfg.val_windows, len(val)), cfg.batch):
+                items = [val[i] for i in range(s, min(s + cfg.batch, cfg.val_windows, len(val)))]
+                batch = _to({k: torch.stack([it[k] for it in items]) for k in items[0]}, device)
+                ls = loss_on(batch, val_sdf, g)
+                for k, v in ls.items():
+                    tot[k] = tot.get(k, 0.0) + float(v) * len(items)
+                cnt += len(items)
+        net.train()
+        return {k: v / cnt for k, v in tot.items()}
+
+    net.train()
+    t0, t_last, s_last = time.time(), time.time(), step
+    acc = {}
+    it = iter(loader)
+    while step < cfg.steps:
+        batch = _to(next(it), device)
+        losses = loss_on(batch, (sdf_vals, sdf_lo, sdf_hi))
+        opt.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        if cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+        opt.step()
+        step += 1
+        for k, v in losses.items():
+            acc[k] = acc.get(k, 0.0) + float(v.detach())
+        if rank == 0 and (step % cfg.log_every == 0 or step == cfg.steps):
+            nlog = step - s_last
+            rate = nlog / max(time.time() - t_last, 1e-9)
+            rec = {"step": step, **{k: v / nlog for k, v in acc.items()}, "steps_per_s": rate, "time": time.time() - t0}
+            eta = (cfg.steps - step) / max(rate, 1e-9)
+            say(f"step {step}/{cfg.steps} " + " ".join(f"{k} {v / nlog:.4f}" for k, v in acc.items())
+                + f" | {rate:.2f} it/s, ETA {eta / 60:.1f} min")
+            if val is not None and (step % cfg.val_every == 0 or step == cfg.steps):
+                rec["val"] = validate()
+                say("  validation " + " ".join(f"{k} {v:.4f}" for k, v in rec["val"].items()))
+            log.write(json.dumps(rec) + "\n")
+            log.flush()
+            acc, t_last, s_last = {}, time.time(), step
+        if rank == 0 and (step % cfg.ckpt_every == 0 or step == cfg.steps):
+            _save_ckpt(ck, net, opt, step, {"preset": cfg.preset})
+            save_model(out, net, stats, torch.as_tensor(ds.basis),
+                       {"train": cfg.to_dict(), "loss": dataclasses.asdict(cfg.loss), "steps": step})
+    if log:
+        log.close()
+    if ws > 1:
+        torch.distributed.barrier()
+        torch.distributed.destroy_process_group()
+    say(f"done: {step} steps in {(time.time() - t0) / 60:.1f} min; model in {out}")
+    return out
+
+
+def add_train_args(p) -> None:
+    p.add_argument("--data", required=True, help="dataset folder (objects.json, clips/, split.json)")
+    p.add_argument("--config", default="small", help="network preset: small, paper or tiny")
+    p.add_argument("--out", required=True, help="run folder (checkpoints, log, model)")
+    for name, typ in (("steps", int), ("batch", int), ("lr", float), ("seed", int), ("workers", int),
+                      ("log_every", int), ("ckpt_every", int), ("val_every", int), ("stride", int)):
+        p.add_argument(f"--{name.replace('_', '-')}", type=typ, default=None)
+    p.add_argument("--body", default=None, help="SMPL-X folder (default: the bundled free body)")
+    p.add_argument("--no-bf16", action="store_true", help="train the network in float32")
+    for name in ("w_diff", "w_recon", "w_inter"):
+        p.add_argument(f"--{name.replace('_', '-')}", type=float, default=None, help="loss weight (0 switches it off)")
+    p.add_argument("--simple-recon", action="store_true", help="L_recon on every frame, not only hands in contact")
+    p.add_argument("--no-part-pe", action="store_true", help="ablation: no part-wise positional encoding")
+
+
+def config_from_args(a) -> TrainConfig:
+    kw = {k: getattr(a, k) for k in ("steps", "batch", "lr", "seed", "workers", "log_every", "ckpt_every",
+                                      "val_every", "stride") if getattr(a, k) is not None}
+    loss = {k: getattr(a, k) for k in ("w_diff", "w_recon", "w_inter") if getattr(a, k) is not None}
+    if a.simple_recon:
+        loss["contact_aware"] = False
+    return TrainConfig(data=a.data, out=a.out, preset=a.config, body=a.body, bf16=not a.no_bf16,
+                       loss=LossConfig(**loss), net_overrides={"part_pe": False} if a.no_part_pe else None, **kw)
