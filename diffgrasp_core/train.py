@@ -177,14 +177,14 @@ def train(cfg: TrainConfig, progress=print) -> Path:
     log = open(out / "train_log.jsonl", "a") if rank == 0 else None
     autocast = cfg.bf16 and device.type == "cpu"
 
-    def loss_on(batch, sdf_bank, g=None):
+    def loss_on(batch, sdf_bank, g=None, module=None):
         x0 = stats.norm_motion(batch["motion"])
         B = x0.shape[0]
         n = torch.randint(0, sched.N, (B,), generator=g, device="cpu").to(device)
         noise = torch.randn(x0.shape, generator=g, device="cpu").to(device)
         x_n = sched.add_noise(x0, noise, n)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
-            x0_hat = model(x_n, n, stats.norm_obj(batch["obj"]), stats.norm_bps(batch["bps"]), batch["ident"])
+            x0_hat = (module or model)(x_n, n, stats.norm_obj(batch["obj"]), stats.norm_bps(batch["bps"]), batch["ident"])
         oi = batch["object_index"]
         sdf = (sdf_bank[0][oi], sdf_bank[1][oi], sdf_bank[2][oi])
         return diffgrasp_losses(x0_hat.float(), x0, batch, stats, body, sdf, cfg.loss)
@@ -197,7 +197,7 @@ def train(cfg: TrainConfig, progress=print) -> Path:
             for s in range(0, min(cfg.val_windows, len(val)), cfg.batch):
                 items = [val[i] for i in range(s, min(s + cfg.batch, cfg.val_windows, len(val)))]
                 batch = _to({k: torch.stack([it[k] for it in items]) for k in items[0]}, device)
-                ls = loss_on(batch, val_sdf, g)
+                ls = loss_on(batch, val_sdf, g, module=net)  # unwrapped: rank 0 alone, no collectives
                 for k, v in ls.items():
                     tot[k] = tot.get(k, 0.0) + float(v) * len(items)
                 cnt += len(items)
