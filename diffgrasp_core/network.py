@@ -114,7 +114,7 @@ class DiffGraspNet(nn.Module):
         """x_n (B, T, MOTION_DIM) noisy normalised motion, n (B,) diffusion steps,
         memory (B, 3T, d) -> x0_hat (B, T, MOTION_DIM)."""
         T = x_n.shape[1]
-        h = self.motion_in(x_n) + self.frame_pe_d[:T] + self.step_mlp(sinusoidal(n, self.cfg.d_model))[:, None]
+        h = self.motion_in(x_n) + self.frame_pe_d[:T] + self.step_mlp(sinusoidal(n, self.cfg.d_model).to(x_n.dtype))[:, None]
         return self.motion_out(self.out_norm(self.decoder(h, memory)))
 
     def forward(self, x_n, n, obj, bps, ident):

@@ -46,6 +46,7 @@ class TrainConfig:
     stride: int = 15
     contact_threshold: float = 0.01
     grad_clip: float = 1.0
+    bps_cache: bool = True  # per-window BPS cached on local disk (.cache/diffgrasp/bps)
     bf16: bool = True  # autocast the network in bfloat16 on CPU (faster there); fp32 losses
     body: str | None = None  # SMPL-X folder; None = the bundled free body
     loss: LossConfig = LossConfig()
@@ -140,7 +141,7 @@ def train(cfg: TrainConfig, progress=print) -> Path:
     body = load_body_model(cfg.body).to(device)
     net_cfg = NetworkConfig.preset(cfg.preset, frames=cfg.window, **(cfg.net_overrides or {}))
     ds = WindowDataset(cfg.data, "train", window=cfg.window, stride=cfg.stride, body=load_body_model(cfg.body),
-                       contact_threshold=cfg.contact_threshold)
+                       contact_threshold=cfg.contact_threshold, bps_cache=cfg.bps_cache)
     val = None
     if "val" in ds.index.split:
         val = WindowDataset(cfg.data, "val", window=cfg.window, stride=cfg.stride, body=ds.body, basis=ds.basis,

@@ -143,3 +143,12 @@ def test_ddp_two_gloo_processes(fixture_dir, tmp_path):
     log = [json.loads(l) for l in (tmp_path / "ddp" / "train_log.jsonl").read_text().splitlines()]
     assert [l["step"] for l in log] == [1, 2, 3]
     load_model(tmp_path / "ddp")
+
+
+def test_bps_cache_gives_the_same_windows(fixture_dir, tmp_path):
+    a = WindowDataset(fixture_dir, "train", stride=6, cache_dir=tmp_path)
+    b = WindowDataset(fixture_dir, "train", stride=6, cache_dir=tmp_path, bps_cache=True)
+    for i in (0, 5):
+        first, again = b[i]["bps"], b[i]["bps"]  # computed, then read from the cache
+        assert torch.allclose(first, a[i]["bps"], atol=1e-3) and torch.allclose(again, first, atol=1e-3)
+    assert len(list((tmp_path / "bps").rglob("*.npy"))) == 2

@@ -9,6 +9,7 @@ and cached on disk (``cache_dir``).
 from __future__ import annotations
 
 import hashlib
+import os
 from pathlib import Path
 
 import numpy as np
@@ -44,7 +45,8 @@ def contact_labels(body: BodyModel, clip: Clip, geom: ObjectGeometry, threshold:
 class WindowDataset(torch.utils.data.Dataset):
     def __init__(self, root: str | Path, split: str = "train", window: int = 30, stride: int = 15,
                  body: BodyModel | None = None, basis: np.ndarray | None = None, contact_threshold: float = 0.01,
-                 sdf_resolution: int = 64, cache_dir: str | Path | None = None, canonical_facing: bool = True):
+                 sdf_resolution: int = 64, cache_dir: str | Path | None = None, canonical_facing: bool = True,
+                 bps_cache: bool = False):
         self.index = read_dataset(root)
         if split not in self.index.split:
             raise DataError(f"{root}: no split {split!r} (has {', '.join(self.index.split)})")
@@ -63,6 +65,12 @@ class WindowDataset(torch.utils.data.Dataset):
         if not self.windows:
             raise DataError(f"{root}: split {split!r} has no clip of at least {window} frames at {FPS:g} Hz")
         self._sdf_resolution = sdf_resolution
+        self.bps_cache = bps_cache
+        if bps_cache:
+            key = hashlib.sha1(self.basis.tobytes() + str((window, canonical_facing, str(Path(root).resolve()))).encode()
+                               + "".join(f"{c.clip_id}:{c.frames}:{float(c.obj_transl.sum()):.6f}" for c in self.clips).encode())
+            self._bps_dir = self.cache_dir / "bps" / key.hexdigest()[:16]
+            self._bps_dir.mkdir(parents=True, exist_ok=True)
         self._sdf_bank = None
 
     def __len__(self) -> int:
@@ -94,6 +102,24 @@ class WindowDataset(torch.utils.data.Dataset):
             self._sdf_bank = (torch.stack(vals), torch.stack(los), torch.stack(his))
         return self._sdf_bank
 
+    def _bps(self, ci: int, start: int, geom, orot, otr) -> np.ndarray:
+        """BPS of one window (~30 ms to compute), cached on local disk as float16 when
+        ``bps_cache`` is on (the canonical frame depends on the window's first frame, so the
+        cache is per window). Never committed: 20k windows take ~3.7 GB."""
+        if not self.bps_cache:
+            return bps_encode(geom, self.basis, orot.numpy(), otr.numpy(), workers=1)
+        f = self._bps_dir / f"{self.clips[ci].clip_id}_{start}.npy"
+        if f.is_file():
+            try:
+                return np.load(f).astype(np.float32)
+            except (ValueError, OSError):
+                pass  # a partial file from an interrupted run: recompute
+        bps = bps_encode(geom, self.basis, orot.numpy(), otr.numpy(), workers=1).astype(np.float16)
+        tmp = f.with_suffix(f".{os.getpid()}.tmp.npy")
+        np.save(tmp, bps)
+        os.replace(tmp, f)
+        return bps.astype(np.float32)  # the same values as a later cache hit
+
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         ci, s = self.windows[i]
         c = self.clips[ci]
@@ -115,7 +141,7 @@ class WindowDataset(torch.utils.data.Dataset):
         with torch.no_grad():
             joints = self.body(rm, betas, tr).joints
         kappa = joints[:, list(WRISTS)] - W[:, None, 0:3]
-        bps = bps_encode(geom, self.basis, orot.numpy(), otr.numpy(), workers=1)
+        bps = self._bps(ci, s, geom, orot, otr)
         return {
             "motion": pack_motion(tr, rm, kappa).float(),
             "obj": W.float(),
