@@ -47,7 +47,7 @@ class TrainConfig:
     contact_threshold: float = 0.01
     grad_clip: float = 1.0
     bps_cache: bool = True  # per-window BPS cached on local disk (.cache/diffgrasp/bps)
-    bf16: bool = True  # autocast the network in bfloat16 on CPU (faster there); fp32 losses
+    bf16: bool = True  # autocast the network in bfloat16 (faster on this CPU and on GPUs); fp32 losses
     body: str | None = None  # SMPL-X folder; None = the bundled free body
     loss: LossConfig = LossConfig()
     net_overrides: dict | None = None
@@ -176,7 +176,7 @@ def train(cfg: TrainConfig, progress=print) -> Path:
                                          persistent_workers=cfg.workers > 0, drop_last=True,
                                          worker_init_fn=lambda _: torch.set_num_threads(1))
     log = open(out / "train_log.jsonl", "a") if rank == 0 else None
-    autocast = cfg.bf16 and device.type == "cpu"
+    autocast = cfg.bf16
 
     def loss_on(batch, sdf_bank, g=None, module=None):
         x0 = stats.norm_motion(batch["motion"])
@@ -184,7 +184,7 @@ def train(cfg: TrainConfig, progress=print) -> Path:
         n = torch.randint(0, sched.N, (B,), generator=g, device="cpu").to(device)
         noise = torch.randn(x0.shape, generator=g, device="cpu").to(device)
         x_n = sched.add_noise(x0, noise, n)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
             x0_hat = (module or model)(x_n, n, stats.norm_obj(batch["obj"]), stats.norm_bps(batch["bps"]), batch["ident"])
         oi = batch["object_index"]
         sdf = (sdf_bank[0][oi], sdf_bank[1][oi], sdf_bank[2][oi])

@@ -134,7 +134,7 @@ def test_checkpoint_errors(tmp_path, fixture_dir):
 
 def test_ddp_two_gloo_processes(fixture_dir, tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
            "-m", "diffgrasp_core", "train", "--data", str(fixture_dir), "--config", "tiny", "--out", str(tmp_path / "ddp"),
            "--steps", "3", "--batch", "2", "--workers", "0", "--log-every", "1", "--ckpt-every", "3", "--val-every", "3"]
     r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
