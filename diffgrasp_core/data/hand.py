@@ -1,0 +1,279 @@
+"""Grasp synthesis on an object's SDF: place the wrist, pre-shape, close the fingers.
+
+A grasp is the wrist's pose in the object frame (``R_ow``, ``t_ow``: wrist-local points, in the
+body's canonical axes with the wrist joint at the origin, -> object frame) plus the 15 finger
+rotations of that hand (axis-angle). Closing follows DESIGN.md section 9: curl every finger in
+one batch of candidate angles, find each segment's first contact (signed distance < 1.5 mm),
+freeze that joint and those nearer the palm, let outer joints keep curling; a segment already
+touching freezes at once."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..body import smplx_format as fmt
+from ..body.model import BodyModel
+from ..body.poses import finger_flexion_axis
+from ..geometry import SDFGrid
+
+FINGERS = ("index", "middle", "pinky", "ring", "thumb")  # SMPL-X order within a hand
+LIMITS = {"index": (1.45, 1.75, 1.2), "middle": (1.45, 1.75, 1.2), "ring": (1.45, 1.75, 1.2),
+          "pinky": (1.45, 1.75, 1.2), "thumb": (1.0, 0.9, 1.1)}
+RELAXED = (0.84, 1.08, 0.6)
+CONTACT = 0.0015
+
+
+def _side_sign(side: str) -> float:
+    return 1.0 if side == "left" else -1.0
+
+
+def rest_frame(side: str) -> np.ndarray:
+    """Columns: finger direction f, palm normal n, thumb direction t in the canonical body frame."""
+    return np.stack([[_side_sign(side), 0, 0], [0, -1.0, 0], [0, 0, 1.0]], 1)
+
+
+def joint_axes(side: str) -> np.ndarray:
+    """(15, 3) flexion axes of the hand's joints in SMPL-X order; the thumb's first joint also
+    swings under the palm (opposition about the hand's long axis)."""
+    axes = []
+    for finger in FINGERS:
+        a = finger_flexion_axis(side, finger)
+        for k in range(3):
+            if finger == "thumb" and k == 0:
+                opp = np.array([1.0, 0, 0])
+                v = opp + 0.6 * a
+                axes.append(v / np.linalg.norm(v))
+            else:
+                axes.append(a)
+    return np.array(axes)
+
+
+@dataclass
+class Grasp:
+    side: str
+    R_ow: np.ndarray  # (3, 3)
+    t_ow: np.ndarray  # (3,)
+    fingers: np.ndarray  # (15, 3) axis-angle
+    kind: str
+    penetration: float  # m, deepest hand vertex inside
+    contacts: int  # finger segments (incl. palm) touching
+
+
+class HandGeometry:
+    """The hand of one body (side, betas): vertices in the wrist-local frame for finger poses."""
+
+    def __init__(self, body: BodyModel, betas: np.ndarray, side: str):
+        self.body, self.side = body, side
+        self.betas = torch.as_tensor(np.asarray(betas, np.float32))[None]
+        self.ids = body.vertex_set(f"{side}_hand")
+        self.wrist = fmt.LEFT_WRIST if side == "left" else fmt.RIGHT_WRIST
+        self.joints = list(fmt.LEFT_HAND_JOINTS if side == "left" else fmt.RIGHT_HAND_JOINTS)
+        J = body.rest_joints(self.betas)[0]
+        self.wrist_rest = J[self.wrist]
+        w = body.weights[self.ids][:, [self.wrist] + self.joints]
+        self.segment = w.argmax(1).numpy()  # 0 = palm (wrist), 1..15 = finger joints in order
+        self.axes = torch.as_tensor(joint_axes(side), dtype=torch.float32)
+        rest = self.local(torch.zeros(1, 15))[0].numpy()
+        palm = rest[self.segment == 0]
+        palm_side = palm[palm[:, 1] < np.median(palm[:, 1])]
+        self.palm_centre = palm_side.mean(0)  # on the palm's surface, wrist-local
+        self.rest_local = rest
+
+    def local(self, angles: torch.Tensor) -> torch.Tensor:
+        """(K, 15) flexion angles -> (K, n, 3) hand vertices, wrist-local."""
+        return self.local_aa(angles[..., None] * self.axes)
+
+    def local_aa(self, aa: torch.Tensor) -> torch.Tensor:
+        """(K, 15, 3) finger axis-angles -> (K, n, 3) wrist-local hand vertices."""
+        from ..rotations import axis_angle_to_matrix
+
+        K = aa.shape[0]
+        rm = torch.eye(3).expand(K, fmt.NUM_JOINTS, 3, 3).clone()
+        rm[:, self.joints] = axis_angle_to_matrix(aa)
+        with torch.no_grad():
+            v = self.body(rm, self.betas.expand(K, -1), vertices=self.ids).vertices
+        return v - self.wrist_rest
+
+
+def _to_obj(local: torch.Tensor, R: np.ndarray, t: np.ndarray) -> torch.Tensor:
+    return local @ torch.as_tensor(R, dtype=torch.float32).T + torch.as_tensor(t, dtype=torch.float32)
+
+
+def _profile(c: torch.Tensor) -> torch.Tensor:
+    """(K,) curl progress -> (K, 3) per-joint progress: the proximal joint leads, so segments
+    meet the surface from the palm outward and the finger wraps (not just its tip)."""
+    return torch.stack([(1.6 * c).clamp(0, 1), (1.6 * c - 0.3).clamp(0, 1), (1.6 * c - 0.6).clamp(0, 1)], -1)
+
+
+def close_fingers(hand: HandGeometry, sdf: SDFGrid, R: np.ndarray, t: np.ndarray, active_fingers=FINGERS,
+                  start: np.ndarray | None = None, K: int = 32, rounds: int = 3) -> np.ndarray:
+    """(15,) flexion angles closing the active fingers onto the surface (see module doc)."""
+    theta = np.zeros(15) if start is None else start.copy()
+    lim = torch.as_tensor([LIMITS[f][k] for f in FINGERS for k in range(3)], dtype=torch.float32)
+    active = np.array([f in active_fingers for f in FINGERS for _ in range(3)])
+    seg_masks = [hand.segment == j + 1 for j in range(15)]
+
+    def candidates(th0, act, c):
+        prog = _profile(c).repeat(1, 5)  # (K, 15)
+        return th0 + prog * (lim - th0) * torch.as_tensor(act, dtype=torch.float32)
+
+    def first_touch(d, js):
+        for k in range(d.shape[0]):
+            touch = [j for j in js if (d[k, seg_masks[j]] < CONTACT).any()]
+            if touch:
+                return k, min(touch)
+        return None
+
+    for _ in range(rounds):
+        if not active.any():
+            break
+        th0 = torch.as_tensor(theta, dtype=torch.float32)
+        c = torch.linspace(0, 1, K)
+        cand = candidates(th0, active, c)
+        d = sdf.query(_to_obj(hand.local(cand), R, t)).numpy()  # (K, n)
+        hits = {}
+        for fi in range(5):
+            js = [3 * fi + k for k in range(3)]
+            if not active[js].any():
+                continue
+            h = first_touch(d, js)
+            if h is None:
+                theta[js] = cand[-1, js].numpy()
+                active[js] = False
+            elif h[0] == 0:
+                for j in js:
+                    active[j] = active[j] and j > h[1]
+            else:
+                hits[fi] = h
+        if hits:  # refine each touching finger between the last free and the first touching step
+            sub = torch.linspace(0, 1, 9)
+            c_lo = torch.tensor([float(c[h[0] - 1]) for h in hits.values()])
+            step = float(c[1] - c[0])
+            fine_c = c_lo[None, :] + sub[:, None] * step  # (9, n_hits)
+            fine = th0.expand(9, 15).clone()
+            for col, fi in enumerate(hits):
+                js = [3 * fi + k for k in range(3)]
+                fine[:, js] = candidates(th0, active, fine_c[:, col])[:, js]
+            dfine = sdf.query(_to_obj(hand.local(fine), R, t)).numpy()
+            for col, (fi, (k, seg)) in enumerate(hits.items()):
+                js = [3 * fi + k2 for k2 in range(3)]
+                h2 = first_touch(dfine, js)
+                kk = (h2[0] - 1) if h2 is not None and h2[0] > 0 else (8 if h2 is None else 0)
+                theta[js] = fine[kk, js].numpy()
+                seg = h2[1] if h2 is not None else seg
+                for j in js:
+                    active[j] = active[j] and j > seg
+    return theta
+
+
+def grasp_quality(hand: HandGeometry, sdf: SDFGrid, R, t, theta) -> tuple[float, set, np.ndarray]:
+    d = sdf.query(_to_obj(hand.local(torch.as_tensor(theta, dtype=torch.float32)[None]), R, t))[0].numpy()
+    pen = float(max(0.0, -d.min()))
+    touching = {int(s) for s in np.unique(hand.segment[d < 0.002])}
+    return pen, touching, d
+
+
+def place_along_normal(hand: HandGeometry, sdf: SDFGrid, R: np.ndarray, target: np.ndarray, n: np.ndarray,
+                       clearance: float = 0.001, theta: np.ndarray | None = None) -> np.ndarray:
+    """Wrist translation that puts the palm centre on the line ``target - s n`` with the hand
+    (at ``theta``) clearing the surface by ``clearance`` at the closest point."""
+    local = hand.local(torch.as_tensor(np.zeros(15) if theta is None else theta, dtype=torch.float32)[None])[0]
+    local = local[torch.as_tensor(np.isin(hand.segment, (0, 13)))]  # palm + thenar (thumb base)
+    rot_local = local @ torch.as_tensor(R, dtype=torch.float32).T
+    pc = R @ hand.palm_centre
+    s = torch.linspace(0.3, -0.1, 161)  # from 30 cm back to 10 cm through
+    ts = torch.as_tensor(target - pc, dtype=torch.float32)[None] - s[:, None] * torch.as_tensor(n, dtype=torch.float32)
+    d = sdf.query(rot_local[None] + ts[:, None]).min(1).values.numpy()
+    ok = np.nonzero(d < clearance)[0]
+    k = ok[0] if len(ok) else len(s) - 1
+    # refine between the last clear and the first touching offset
+    if 0 < k < len(s):
+        lo, hi = float(s[k - 1]), float(s[k])
+        for _ in range(12):
+            mid = 0.5 * (lo + hi)
+            tm = torch.as_tensor(target - pc - mid * n, dtype=torch.float32)
+            dm = float(sdf.query(rot_local + tm).min())
+            lo, hi = (mid, hi) if dm > clearance else (lo, mid)
+        return target - pc - lo * n
+    return (ts[k]).numpy()
+
+
+def frame_from(f: np.ndarray, n: np.ndarray, side: str) -> np.ndarray:
+    """Rotation taking the rest hand frame to finger direction f and palm normal n (object frame)."""
+    f = f / np.linalg.norm(f)
+    n = n - (n @ f) * f
+    n /= np.linalg.norm(n)
+    t = np.cross(f, n) if side == "right" else np.cross(n, f)
+    return np.stack([f, n, t], 1) @ rest_frame(side).T
+
+
+def synthesize_grasp(hand: HandGeometry, sdf: SDFGrid, extent: np.ndarray, kind: str, approach: np.ndarray,
+                     rng: np.random.Generator, tries: int = 6) -> Grasp | None:
+    """A grasp of ``kind`` ('power', 'top', 'pinch', 'press') for an object standing on z = 0
+    with bounding-box ``extent`` (its frame centred in x, y), approached along the horizontal
+    unit vector ``approach`` (from the body toward the object, object frame)."""
+    up = np.array([0, 0, 1.0])
+    best = None
+    for _ in range(tries):
+        a = approach / np.linalg.norm(approach)
+        a = _rotz(rng.uniform(-0.35, 0.35)) @ a
+        if kind in ("power",):
+            f = a.copy()
+            n = np.cross(up, f) if hand.side == "right" else np.cross(f, up)
+            R = frame_from(f, n, hand.side)
+            R = _rot(n, rng.uniform(-0.25, 0.45) * (1 if hand.side == "right" else -1)) @ R  # fingers tilt down
+            h = np.clip(rng.uniform(0.4, 0.65) * extent[2], min(0.05, extent[2] * 0.5), max(extent[2] - 0.02, 0.01))
+            n = R @ rest_frame(hand.side)[:, 1]
+            fdir = R @ rest_frame(hand.side)[:, 0]
+            target = np.array([0, 0, h]) - 0.015 * fdir
+            active = FINGERS
+        elif kind in ("top", "pinch"):
+            f = a.copy()
+            n = -up
+            R = frame_from(f, n, hand.side)
+            R = _rot(up, rng.uniform(-0.5, 0.5)) @ R
+            fdir = R @ rest_frame(hand.side)[:, 0]
+            target = np.array([0, 0, extent[2]]) - (0.03 if kind == "top" else 0.045) * fdir
+            n = -up
+            active = FINGERS if kind == "top" else ("index", "middle", "thumb")
+        elif kind == "press":  # a large object held between two palms: palm on the side, fingers forward
+            f = a.copy()
+            side_dir = np.cross(up, f) if hand.side == "right" else np.cross(f, up)
+            R = frame_from(_rot(side_dir, -0.3) @ f, side_dir, hand.side)
+            n = side_dir
+            target = np.array([0, 0, 0.55 * extent[2]])
+            active = FINGERS
+        else:
+            raise ValueError(f"unknown grasp kind {kind!r}")
+        pre = np.array([0.15, 0.15, 0.1] * 4 + [-0.2, 0.1, 0.1])  # thumb open
+        t = place_along_normal(hand, sdf, R, target, n, theta=pre)
+        relaxed_start = pre.copy()
+        if kind == "pinch":
+            for fi, fname in enumerate(FINGERS):
+                if fname in ("ring", "pinky"):
+                    relaxed_start[3 * fi:3 * fi + 3] = RELAXED
+        theta = close_fingers(hand, sdf, R, t, active_fingers=active, start=relaxed_start)
+        pen, touching, _ = grasp_quality(hand, sdf, R, t, theta)
+        thumb = any(s in touching for s in (13, 14, 15))
+        fingers_touching = len({(s - 1) // 3 for s in touching if 1 <= s <= 12})
+        ok = pen <= 0.002 and (kind == "press" or (thumb and fingers_touching >= (1 if kind == "pinch" else 2)))
+        score = (ok, len(touching) - pen * 1000)
+        g = Grasp(hand.side, R, t, theta[:, None] * joint_axes(hand.side), kind, pen, len(touching))
+        if best is None or score > best[0]:
+            best = (score, g)
+        if ok and len(touching) >= 6:
+            break
+    return best[1] if best and best[0][0] else None
+
+
+def _rotz(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def _rot(axis, angle):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
