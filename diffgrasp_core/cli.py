@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -59,6 +60,19 @@ def _cmd_fixture(args) -> int:
     return 0
 
 
+def _cmd_synth(args) -> int:
+    from .data.synth import synth
+
+    objs = args.objects.split(",") if args.objects else None
+    out = synth(args.out, args.clips, seed=args.seed, workers=args.workers, objects=objs, batch=args.batch)
+    import json
+
+    m = json.loads((out / "manifest.json").read_text())
+    print(f"{m['clips']} clips kept of {m['attempts']} attempts ({m['windows_30_stride_15']} windows); "
+          f"rejections: {m['reject_reasons']}; manifest in {out / 'manifest.json'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="diffgrasp", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -90,6 +104,15 @@ def build_parser() -> argparse.ArgumentParser:
     tr = sub.add_parser("train", help="train a model (resumable; torchrun for several processes)")
     add_train_args(tr)
     tr.set_defaults(func=_cmd_train)
+
+    sy = sub.add_parser("synth", help="generate synthetic grasp clips (resumable, parallel)")
+    sy.add_argument("--out", required=True)
+    sy.add_argument("--clips", type=int, required=True, help="clip attempts (the quality gate keeps most)")
+    sy.add_argument("--seed", type=int, default=0)
+    sy.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2)))
+    sy.add_argument("--batch", type=int, default=8, help="clips solved together by one IK call")
+    sy.add_argument("--objects", default=None, help="comma-separated catalogue ids (default: all)")
+    sy.set_defaults(func=_cmd_synth)
 
     fx = sub.add_parser("make-fixture", help="write the tiny test dataset (a body carrying a box)")
     fx.add_argument("--out", required=True)

@@ -81,3 +81,71 @@ def render_body_sheet(model, out_path: str | Path, betas=None) -> Path:
     fig.savefig(out, dpi=80, bbox_inches="tight")
     plt.close(fig)
     return out
+
+
+def render_clip_sheet(model, clips_and_meshes, out_path: str | Path, frames_per_clip: int = 5, table=True) -> Path:
+    """A contact sheet: rows = clips, columns = evenly spaced frames. ``clips_and_meshes``:
+    [(Clip, trimesh.Trimesh)] in world z-up; drawn from the front-right, 3/4 view."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch
+
+    from .rotations import axis_angle_to_matrix
+
+    rows = len(clips_and_meshes)
+    fig, axes = plt.subplots(rows, frames_per_clip, figsize=(3.2 * frames_per_clip, 4.2 * rows), squeeze=False)
+    faces = model.faces.numpy()
+    for r, (clip, mesh) in enumerate(clips_and_meshes):
+        idx = np.linspace(0, clip.frames - 1, frames_per_clip).round().astype(int)
+        rm = axis_angle_to_matrix(torch.as_tensor(clip.poses[idx]))
+        with torch.no_grad():
+            V = model(rm, torch.as_tensor(clip.betas)[None].expand(len(idx), -1), torch.as_tensor(clip.transl[idx]),
+                      vertices="all").vertices.numpy()
+        # view from the body's front-right at frame 0
+        fwd = rm[0, 0][:, 2].numpy()
+        fwd[2] = 0
+        fwd /= np.linalg.norm(fwd) + 1e-9
+        side = np.cross(np.array([0, 0, 1.0]), fwd)
+        view = fwd * 1.0 + side * 0.8 + np.array([0, 0, 0.45])
+        for c, f in enumerate(idx):
+            ov = mesh.vertices @ clip.obj_rot[f].T + clip.obj_transl[f]
+            allv = np.concatenate([V[c], ov])
+            allf = np.concatenate([faces, mesh.faces + V.shape[1]])
+            cols = np.concatenate([np.tile([0.75, 0.62, 0.52], (len(faces), 1)), np.tile([0.35, 0.55, 0.85], (len(mesh.faces), 1))])
+            _shade_colored(axes[r, c], allv, allf, cols, view, np.array([0, 0, 1.0]))
+            title = f"{clip.object_id[:22]} t={f / clip.fps:.1f}s" if c == 0 else f"t={f / clip.fps:.1f}s"
+            if clip.contact is not None:
+                title += " " + "".join("LR"[h] if clip.contact[f, h] else "-" for h in range(2))
+            axes[r, c].set_title(title, fontsize=8)
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=70, bbox_inches="tight")
+    plt.close(fig)
+    return out
+
+
+def _shade_colored(ax, verts, faces, colors, view, up):
+    from matplotlib.collections import PolyCollection
+
+    view = view / np.linalg.norm(view)
+    right = np.cross(up, view)
+    right /= np.linalg.norm(right)
+    up2 = np.cross(view, right)
+    tri = verts[faces]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
+    facing = n @ view > 0
+    tri, n, col = tri[facing], n[facing], colors[facing]
+    order = np.argsort(tri.mean(1) @ view)
+    tri, n, col = tri[order], n[order], col[order]
+    light = view + 0.6 * up2 + 0.4 * right
+    light /= np.linalg.norm(light)
+    lum = 0.25 + 0.75 * np.clip(n @ light, 0, 1)
+    xy = np.stack([tri @ right, tri @ up2], -1)
+    ax.add_collection(PolyCollection(xy, facecolors=np.clip(col * lum[:, None], 0, 1), edgecolors="none", antialiased=False))
+    ax.set_xlim(xy[..., 0].min() - 0.05, xy[..., 0].max() + 0.05)
+    ax.set_ylim(xy[..., 1].min() - 0.05, xy[..., 1].max() + 0.05)
+    ax.set_aspect("equal")
+    ax.axis("off")

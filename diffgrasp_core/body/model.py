@@ -189,8 +189,19 @@ class BodyModel(torch.nn.Module):
         self.register_buffer("faces", torch.as_tensor(data.faces), persistent=False)
         self.num_betas = data.shapedirs.shape[2]
         self._sets = _derive_vertex_sets(data)
-        # joints in topological order: parents[j] < j holds for SMPL-X
-        assert all(int(p) < j for j, p in enumerate(data.parents))
+        # tree levels for batched forward kinematics: (joint ids, their parents' positions in the
+        # concatenation order built level by level)
+        par = [int(p) for p in data.parents]
+        depth = [0] * len(par)
+        for j in range(1, len(par)):
+            depth[j] = depth[par[j]] + 1
+        order, levels = [0], []
+        for d in range(1, max(depth) + 1):
+            idx = [j for j in range(len(par)) if depth[j] == d]
+            levels.append((idx, [order.index(par[j]) for j in idx]))
+            order += idx
+        self._levels = levels
+        self._inv_order = [order.index(j) for j in range(len(par))]
 
     @property
     def num_vertices(self) -> int:
@@ -215,17 +226,20 @@ class BodyModel(torch.nn.Module):
         lead = torch.broadcast_shapes(rotmats.shape[:-3], rest_joints.shape[:-2])
         rotmats = rotmats.expand(lead + rotmats.shape[-3:])
         rest_joints = rest_joints.expand(lead + rest_joints.shape[-2:])
-        parents = self.parents.tolist()
-        rel = rest_joints.clone()
-        rel[..., 1:, :] = rest_joints[..., 1:, :] - rest_joints[..., parents[1:], :]
-        glob_R = [rotmats[..., 0, :, :]]
-        glob_t = [rel[..., 0, :]]
-        for j in range(1, len(parents)):
-            p = parents[j]
-            glob_R.append(glob_R[p] @ rotmats[..., j, :, :])
-            glob_t.append(glob_t[p] + (glob_R[p] @ rel[..., j, :, None])[..., 0])
-        R = torch.stack(glob_R, -3)  # (..., J, 3, 3)
-        joints = torch.stack(glob_t, -2)  # (..., J, 3)
+        parents = self.parents
+        rel = torch.cat([rest_joints[..., :1, :], rest_joints[..., 1:, :] - rest_joints[..., parents[1:], :]], -2)
+        # one batched step per depth of the tree (10 for SMPL-X) instead of one per joint
+        R = rotmats[..., :1, :, :]
+        joints = rel[..., :1, :]
+        order = [0]
+        for idx, par_pos in self._levels:
+            Rp = R[..., par_pos, :, :]
+            R = torch.cat([R, Rp @ rotmats[..., idx, :, :]], -3)
+            joints = torch.cat([joints, joints[..., par_pos, :] + (Rp @ rel[..., idx, :, None])[..., 0]], -2)
+            order += idx
+        inv = self._inv_order
+        R = R[..., inv, :, :]  # back to joint order
+        joints = joints[..., inv, :]
         # A maps a rest-pose point x to R (x - J_rest) + J_posed
         t = joints - (R @ rest_joints[..., None])[..., 0]
         bottom = R.new_zeros(R.shape[:-2] + (1, 4))

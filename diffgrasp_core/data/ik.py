@@ -1,0 +1,192 @@
+"""Whole-body inverse kinematics over a whole clip at once (torch, Adam).
+
+World: z-up, the body starts at the origin facing -y. Variables per frame: global orientation
+(6D), root translation, the 21 body joints (axis-angle); hands, jaw and eyes are given. Terms:
+wrist position/rotation targets (per frame weights), planted feet (ankle + foot joints and the
+ankles' orientation), balance (pelvis over the feet), a per-axis prior toward a natural standing
+pose (stiff collars, spine stiff in twist and side bend, loose shoulders/elbows/hips/knees),
+hinge limits (elbows and knees bend one way), the head looking at a target, temporal smoothness.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..body import smplx_format as fmt
+from ..body.model import BodyModel
+from ..rotations import axis_angle_to_matrix, matrix_to_rot6d, rot6d_to_matrix
+
+J = fmt.JOINT_INDEX
+X90 = torch.tensor([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # body y-up -> world z-up, facing -y
+
+
+def standing_pose() -> torch.Tensor:
+    """(21, 3) axis-angle of body joints 1..21: arms down by the sides, elbows a little bent."""
+    p = torch.zeros(22, 3)
+    p[J["left_shoulder"]] = torch.tensor([0.0, 0.0, -1.25])
+    p[J["right_shoulder"]] = torch.tensor([0.0, 0.0, 1.25])
+    p[J["left_elbow"]] = torch.tensor([0.0, -0.25, 0.0])
+    p[J["right_elbow"]] = torch.tensor([0.0, 0.25, 0.0])
+    return p[1:]
+
+
+def _prior_weights() -> torch.Tensor:
+    w = torch.full((22, 3), 1.0)
+    for s in ("spine1", "spine2", "spine3"):
+        w[J[s]] = torch.tensor([1.5, 12.0, 20.0])  # bend forward, little twist or side bend
+    for s in ("left_collar", "right_collar"):
+        w[J[s]] = 20.0
+    w[J["neck"]] = 2.0
+    w[J["head"]] = 2.0
+    for s in ("left_shoulder", "right_shoulder", "left_elbow", "right_elbow"):
+        w[J[s]] = 0.15
+    for s in ("left_wrist", "right_wrist"):
+        w[J[s]] = 0.8
+    for s in ("left_hip", "right_hip", "left_knee", "right_knee"):
+        w[J[s]] = 0.4
+    for s in ("left_ankle", "right_ankle"):
+        w[J[s]] = 1.0
+    for s in ("left_foot", "right_foot"):
+        w[J[s]] = 40.0  # toes stay flat on the floor
+    return w[1:]
+
+
+@dataclass
+class IKTargets:
+    wrist_pos: torch.Tensor  # (T, 2, 3) left, right
+    wrist_rot: torch.Tensor  # (T, 2, 3, 3)
+    wrist_w: torch.Tensor  # (T, 2) weight of the target (0 = free hand: relaxed prior)
+    look: torch.Tensor  # (T, 3) point the head looks at
+    hands: torch.Tensor  # (T, 30, 3) finger axis-angles (left 15, right 15)
+
+
+@dataclass
+class IKResult:
+    poses: torch.Tensor  # (T, 55, 3) axis-angle
+    transl: torch.Tensor  # (T, 3)
+    wrist_err: torch.Tensor  # (T, 2) m, position error where targeted
+    wrist_rot_err: torch.Tensor  # (T, 2) rad
+
+
+def initial_stance(body: BodyModel, betas: torch.Tensor):
+    """Standing pose at the origin facing -y, feet on the floor, for betas (B, 10):
+    (transl (B, 3), joints (B, 55, 3), wrist transforms (B, 2, 4, 4))."""
+    from ..rotations import axis_angle_to_matrix as a2m
+
+    B = betas.shape[0]
+    rm = torch.eye(3).repeat(B, 55, 1, 1)
+    rm[:, 0] = X90
+    rm[:, 1:22] = a2m(standing_pose())
+    with torch.no_grad():
+        out = body(rm, betas, vertices="soles")
+    transl = torch.zeros(B, 3)
+    transl[:, 2] = -out.vertices[:, :, 2].min(1).values
+    joints = out.joints + transl[:, None]
+    A = out.transforms[:, [J["left_wrist"], J["right_wrist"]]].clone()
+    A[:, :, :3, 3] = joints[:, [J["left_wrist"], J["right_wrist"]]]  # the wrist joints' world pose
+    return transl, joints, A
+
+
+def solve_ik(body: BodyModel, betas: torch.Tensor, tg: IKTargets, iters: int = 200, lr: float = 0.03,
+             stoop: torch.Tensor | None = None, segment: torch.Tensor | None = None) -> IKResult:
+    """betas (T, 10) per frame; several clips may be solved at once, concatenated along the
+    frames, with ``segment`` (T,) naming each frame's clip (smoothness stops at boundaries);
+    ``stoop`` (T,) bool starts those frames bent forward (low targets)."""
+    T = tg.wrist_pos.shape[0]
+    go0 = X90
+    tr0, joints0, _ = initial_stance(body, betas)
+    feet_ids = [J["left_ankle"], J["right_ankle"], J["left_foot"], J["right_foot"]]
+    feet0 = joints0[:, feet_ids]  # (T, 4, 3)
+    seg = torch.zeros(T, dtype=torch.long) if segment is None else segment
+    same2 = ((seg[2:] == seg[1:-1]) & (seg[1:-1] == seg[:-2])).float()[:, None]
+    prior = standing_pose()
+    pw = _prior_weights()
+    body_pose = prior.clone().repeat(T, 1, 1)
+    if stoop is not None and stoop.any():
+        body_pose[stoop, J["spine1"] - 1, 0] = 0.3
+        body_pose[stoop, J["spine2"] - 1, 0] = 0.15
+        body_pose[stoop, J["left_knee"] - 1, 0] = 0.3
+        body_pose[stoop, J["right_knee"] - 1, 0] = 0.3
+    body_pose.requires_grad_()
+    go6 = matrix_to_rot6d(go0).repeat(T, 1).clone().requires_grad_()
+    transl = tr0.clone().requires_grad_()
+    opt = torch.optim.Adam([body_pose, go6, transl], lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, iters, eta_min=lr * 0.05)
+    hands_rm = axis_angle_to_matrix(tg.hands)  # (T, 30, 3, 3)
+    eye = torch.eye(3)
+    wrist_ids = [J["left_wrist"], J["right_wrist"]]
+    free = (1 - tg.wrist_w).clamp(0, 1)  # free hand: its arm follows the relaxed prior strongly
+    arm_joints = {0: [J["left_shoulder"] - 1, J["left_elbow"] - 1, J["left_collar"] - 1],
+                  1: [J["right_shoulder"] - 1, J["right_elbow"] - 1, J["right_collar"] - 1]}
+    betas_b = betas
+
+    def forward():
+        rm = torch.cat([rot6d_to_matrix(go6)[:, None], axis_angle_to_matrix(body_pose),
+                        eye.expand(T, 3, 3, 3), hands_rm], 1)
+        out = body(rm, betas_b, transl)
+        return rm, out
+
+    for it in range(iters):
+        rm, out = forward()
+        jts, A = out.joints, out.transforms
+        wp = jts[:, wrist_ids]
+        wr = A[:, wrist_ids, :3, :3]
+        e_pos = ((wp - tg.wrist_pos) ** 2).sum(-1)
+        e_rot = ((wr - tg.wrist_rot) ** 2).sum((-1, -2))
+        loss = (tg.wrist_w * (1500 * e_pos + 1.0 * e_rot)).sum() / T
+        loss = loss + 30000 * ((jts[:, feet_ids] - feet0) ** 2).sum() / T
+        ank = A[:, [J["left_ankle"], J["right_ankle"]], :3, :3]
+        ank0 = X90.expand_as(ank)
+        loss = loss + 60 * ((ank - ank0) ** 2).sum() / T
+        # balance: pelvis (and chest) over the feet's midpoint, within a few cm
+        mid = feet0[:, :, :2].mean(1)
+        for jj, tol in ((0, 0.06), (J["spine3"], 0.14), (J["head"], 0.22)):
+            off = (jts[:, jj, :2] - mid).norm(dim=-1)
+            loss = loss + 30 * ((off - tol).clamp_min(0) ** 2).sum() / T
+        d = body_pose - prior
+        loss = loss + 0.5 * (pw * d ** 2).sum() / T
+        for h in (0, 1):
+            loss = loss + 3.0 * (free[:, h, None, None] * d[:, arm_joints[h]] ** 2).sum() / T
+        # hinges: elbows bend forward only (left: -y, right: +y), knees backward (+x)
+        le, re_ = body_pose[:, J["left_elbow"] - 1], body_pose[:, J["right_elbow"] - 1]
+        # (the forearm's twist about the bone, x, is pronation/supination: allowed within +-1.3 rad)
+        loss = loss + 20 * ((le[:, 1].clamp_min(0)) ** 2 + (re_[:, 1].clamp_max(0)) ** 2 + le[:, 2] ** 2 + re_[:, 2] ** 2
+                            + (le[:, 0].abs() - 1.3).clamp_min(0) ** 2 + (re_[:, 0].abs() - 1.3).clamp_min(0) ** 2).sum() / T
+        for k in ("left_knee", "right_knee"):
+            kn = body_pose[:, J[k] - 1]
+            loss = loss + 20 * ((kn[:, 0].clamp_max(0)) ** 2 + kn[:, 1] ** 2 + kn[:, 2] ** 2).sum() / T
+        # head looks at the target: the head's forward (+z of the body frame) toward it
+        fwd = A[:, J["head"], :3, 2]
+        to = torch.nn.functional.normalize(tg.look - jts[:, J["head"]], dim=-1)
+        loss = loss + 0.2 * (1 - (fwd * to).sum(-1)).sum() / T
+        # the torso stays upright unless a low target asks for a stoop (no side lean)
+        chest_up = A[:, J["spine3"], :3, 1]
+        pelvis_up = A[:, 0, :3, 1]
+        loss = loss + 20.0 * (chest_up[:, 0] ** 2 + chest_up[:, 1].clamp_min(0) ** 2 + 0.1 * (1 - chest_up[:, 2])).sum() / T
+        loss = loss + 30.0 * (1 - pelvis_up[:, 2]).sum() / T
+        # smoothness
+        if T >= 3:
+            acc = (body_pose[2:] - 2 * body_pose[1:-1] + body_pose[:-2]) * same2[:, :, None]
+            loss = loss + 60 * (acc ** 2).sum() / T
+            accr = (transl[2:] - 2 * transl[1:-1] + transl[:-2]) * same2
+            loss = loss + 2000 * (accr ** 2).sum() / T
+            acc6 = (go6[2:] - 2 * go6[1:-1] + go6[:-2]) * same2
+            loss = loss + 60 * (acc6 ** 2).sum() / T
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    with torch.no_grad():
+        rm, out = forward()
+        wp = out.joints[:, wrist_ids]
+        wr = out.transforms[:, wrist_ids, :3, :3]
+        err = (wp - tg.wrist_pos).norm(dim=-1) * (tg.wrist_w > 0)
+        cosang = ((torch.einsum("thij,thij->th", wr, tg.wrist_rot) - 1) / 2).clamp(-1, 1)
+        rerr = torch.acos(cosang) * (tg.wrist_w > 0)
+        from ..rotations import matrix_to_axis_angle
+
+        poses = matrix_to_axis_angle(rm)
+    return IKResult(poses.detach(), transl.detach(), err, rerr)

@@ -1,0 +1,580 @@
+"""Synthetic whole-body grasp clips: ``python -m diffgrasp_core synth --out DIR --clips N --seed S``.
+
+One clip = an object resting on a table, a body (one of 10 fixed subjects) reaching for it,
+grasping it (SDF-closed fingers, the wrist fixed in the object's frame while held), moving it by
+a program (lift and place, carry, to the mouth, inspect, shake, pour; two hands for large
+objects), putting it back, releasing and retreating; whole-body IK over all frames; a quality
+gate on plausibility metrics. Clips are deterministic per (seed, index), written one file each
+(resumable: existing clips are skipped), in parallel over processes.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..body import smplx_format as fmt
+from ..body.model import BodyModel, load_body_model
+from ..geometry import object_from_arrays
+from ..rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from .clips import Clip, write_objects_json
+from .hand import RELAXED, FINGERS, HandGeometry, joint_axes, synthesize_grasp
+from .ik import IKTargets, initial_stance, solve_ik
+from .objects import HELD_OUT, catalogue, catalogue_mesh
+
+GENERATOR_VERSION = 1
+FPS = 15.0
+N_SUBJECTS = 10
+TEST_SUBJECTS = ("s9", "s10")
+PROGRAMS = ("lift_place", "carry", "to_mouth", "inspect", "shake", "pour")
+J = fmt.JOINT_INDEX
+
+
+def subject_betas(i: int) -> np.ndarray:
+    """Fixed body shapes of subjects s1..s10 (index 0..9)."""
+    return (np.random.default_rng(20250101).standard_normal((N_SUBJECTS, 10)) * 0.8)[i].astype(np.float32)
+
+
+# --- small pose helpers (4x4, numpy) ---
+def _T(R, t):
+    M = np.eye(4)
+    M[:3, :3], M[:3, 3] = R, t
+    return M
+
+
+def _rot(axis, angle):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def _minjerk(u):
+    u = np.clip(u, 0, 1)
+    return u**3 * (10 - 15 * u + 6 * u**2)
+
+
+def _slerp_R(R0, R1, w):
+    from scipy.spatial.transform import Rotation, Slerp
+
+    s = Slerp([0, 1], Rotation.from_matrix(np.stack([R0, R1])))
+    return s(np.clip(w, 0, 1)).as_matrix()
+
+
+def interpolate_keys(keys: list[tuple[float, np.ndarray]], times: np.ndarray) -> np.ndarray:
+    """Keyframes [(t, 4x4)] -> (len(times), 4, 4), min-jerk between successive keys."""
+    out = np.zeros((len(times), 4, 4))
+    for i, t in enumerate(times):
+        if t <= keys[0][0]:
+            out[i] = keys[0][1]
+            continue
+        if t >= keys[-1][0]:
+            out[i] = keys[-1][1]
+            continue
+        k = max(j for j in range(len(keys) - 1) if keys[j][0] <= t)
+        (ta, A), (tb, B) = keys[k], keys[k + 1]
+        w = _minjerk((t - ta) / max(tb - ta, 1e-9))
+        out[i] = _T(_slerp_R(A[:3, :3], B[:3, :3], w), A[:3, 3] * (1 - w) + B[:3, 3] * w)
+    return out
+
+
+@dataclass
+class Scene:
+    object_id: str
+    grasp_class: str
+    table_h: float
+    P0: np.ndarray  # object pose on the table at the start
+    hands: tuple  # ('right',) / ('left',) / ('left', 'right')
+
+
+def _program_keys(rng, program: str, P0: np.ndarray, t0: float, ref: dict, hand: str,
+                  off: np.ndarray) -> tuple[list, float, np.ndarray | None]:
+    """Held-phase keyframes from P0 (on the table, at time t0) back to a pose on the table.
+    Targets are chosen for the wrist (comfortably in front of the body) and turned into object
+    positions with ``off`` = object origin - wrist at the pick-up.
+    Returns (keys, end time, optional shake parameters)."""
+    keys = [(t0, P0)]
+    t = t0 + rng.uniform(0.15, 0.3)
+    keys.append((t, P0))  # settle the grasp
+    R0, c0 = P0[:3, :3], P0[:3, 3]
+    sx = -1.0 if hand == "right" else 1.0  # the body's right is -x
+    chest = np.array([ref["chest"][0] + sx * 0.12, ref["chest"][1] - rng.uniform(0.32, 0.42),
+                      ref["chest"][2] - rng.uniform(0.05, 0.2)]) + off
+    lift = c0 + np.array([0, 0, rng.uniform(0.12, 0.3)])
+
+    def go(pos, R=None, dur=(0.6, 1.1)):
+        nonlocal t
+        t += rng.uniform(*dur)
+        keys.append((t, _T(R0 if R is None else R, pos)))
+
+    def hold(dur=(0.2, 0.8)):
+        nonlocal t
+        t += rng.uniform(*dur)
+        keys.append((t, keys[-1][1]))
+
+    shake = None
+    if program == "lift_place":
+        go(lift)
+        hold()
+    elif program == "carry":
+        for _ in range(rng.integers(1, 4)):
+            p = np.array([ref["shoulder"][hand][0] + rng.uniform(-0.25, 0.2) * -sx, rng.uniform(-0.5, -0.3),
+                          rng.uniform(0.85, 1.4)]) + off
+            go(p, _rot([0, 0, 1], rng.uniform(-0.5, 0.5)) @ R0, dur=(0.7, 1.3))
+            hold((0.1, 0.5))
+    elif program == "to_mouth":
+        mouth = ref["mouth"] + np.array([sx * 0.02, -rng.uniform(0.12, 0.18), -0.06])
+        go(chest)
+        go(mouth, _rot([1, 0, 0] if True else [0, 1, 0], rng.uniform(0.3, 0.8)) @ R0)
+        hold((0.4, 1.0))
+        go(chest)
+    elif program == "inspect":
+        go(chest)
+        for _ in range(rng.integers(2, 4)):
+            ax = rng.standard_normal(3)
+            go(chest + rng.uniform(-0.05, 0.05, 3), _rot(ax, rng.uniform(0.4, 1.0)) @ R0, dur=(0.6, 1.0))
+        go(chest, R0)
+    elif program == "shake":
+        go(chest)
+        t_s = t
+        dur = rng.uniform(1.0, 2.0)
+        hold((dur, dur))
+        freq = rng.uniform(2.0, 4.0)
+        amp = rng.uniform(0.025, 0.05)
+        d = rng.standard_normal(3)
+        d /= np.linalg.norm(d)
+        shake = (t_s, t_s + dur, freq, amp, d)
+    elif program == "pour":
+        go(chest + np.array([0, -0.05, 0.05]))
+        ax = np.array([0, 1.0, 0]) if rng.random() < 0.5 else np.array([1.0, 0, 0])
+        go(chest + np.array([0, -0.05, 0.1]), _rot(ax, sx * rng.uniform(1.0, 1.6)) @ R0, dur=(0.7, 1.1))
+        hold((0.5, 1.0))
+        go(chest + np.array([0, -0.05, 0.05]), R0)
+    elif program == "two_hand_carry":
+        go(c0 + np.array([0, 0.05, rng.uniform(0.1, 0.25)]))
+        go(c0 + np.array([rng.uniform(-0.2, 0.2), rng.uniform(0.0, 0.12), rng.uniform(0.1, 0.3)]),
+           _rot([0, 0, 1], rng.uniform(-0.3, 0.3)) @ R0, dur=(0.8, 1.4))
+        hold()
+    else:
+        raise ValueError(program)
+    # put it back on the table, shifted a little
+    place = c0 + np.array([rng.uniform(-0.12, 0.12), rng.uniform(-0.06, 0.06), 0])
+    Rp = _rot([0, 0, 1], rng.uniform(-0.4, 0.4)) @ R0
+    go(place + np.array([0, 0, 0.06]), Rp)
+    go(place, Rp, dur=(0.4, 0.6))
+    return keys, t, shake
+
+
+def make_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: dict) -> tuple[Clip | None, dict]:
+    """One clip (or None with the reason in the info dict)."""
+    return make_clips([index], seed, body, objects, geoms)[0]
+
+
+def make_clips(indices, seed: int, body: BodyModel, objects: dict, geoms: dict,
+               ik_iters: int = 150) -> list[tuple[Clip | None, dict]]:
+    """Several clips with one batched IK (clips concatenated along the frame axis: the IK's
+    cost is nearly flat in the number of frames on this CPU)."""
+    prepared = [prepare_clip(i, seed, body, objects, geoms) for i in indices]
+    live = [k for k, (ctx, _) in enumerate(prepared) if ctx is not None]
+    out = [(None, info) for _, info in prepared]
+    if not live:
+        return out
+    cat = lambda name: torch.cat([getattr(prepared[k][0]["tg"], name) for k in live])  # noqa: E731
+    tg = IKTargets(cat("wrist_pos"), cat("wrist_rot"), cat("wrist_w"), cat("look"), cat("hands"))
+    betas = torch.cat([prepared[k][0]["bt"].expand(prepared[k][0]["T"], -1) for k in live])
+    stoop = torch.cat([prepared[k][0]["low"] for k in live])
+    segment = torch.cat([torch.full((prepared[k][0]["T"],), k) for k in live])
+    res = solve_ik(body, betas, tg, stoop=stoop, segment=segment, iters=ik_iters)
+    start = 0
+    for k in live:
+        ctx, info = prepared[k]
+        sl = slice(start, start + ctx["T"])
+        start += ctx["T"]
+        part = type(res)(res.poses[sl], res.transl[sl], res.wrist_err[sl], res.wrist_rot_err[sl])
+        out[k] = finish_clip(ctx, part, body, info)
+    return out
+
+
+def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: dict) -> tuple[dict | None, dict]:
+    """Everything before the IK: scene, grasps, object trajectory, wrist targets."""
+    rng = np.random.default_rng([seed, index])
+    info: dict = {"index": index}
+    oids = sorted(objects)
+    oid = oids[rng.integers(len(oids))]
+    obj = objects[oid]
+    g = geoms[oid]
+    sub = int(rng.integers(N_SUBJECTS))
+    betas = subject_betas(sub)
+    bt = torch.as_tensor(betas)[None]
+    tr0, joints0, wrist0 = initial_stance(body, bt)
+    joints0 = joints0[0].numpy()
+    height = float(joints0[J["head"], 2]) + 0.1
+    ref = {"chest": joints0[J["spine3"]], "mouth": joints0[J["head"]] + np.array([0, -0.08, -0.06]),
+           "shoulder": {"left": joints0[J["left_shoulder"]], "right": joints0[J["right_shoulder"]]}}
+    table_h = float(rng.uniform(0.68, 0.95)) * height / 1.7
+    extent = np.ptp(g.vertices, 0)
+    large = obj.grasp == "large"
+    x0 = rng.uniform(-0.22, 0.22) if not large else rng.uniform(-0.05, 0.05)
+    y0 = -rng.uniform(0.38, 0.55) - (0.05 if large else 0.0) - extent[:2].max() * 0.3
+    yaw = rng.uniform(-np.pi, np.pi) if not large else rng.uniform(-0.3, 0.3)
+    P0 = _T(_rot([0, 0, 1], yaw), [x0, y0, table_h])
+    if large:
+        hands = ("left", "right")
+        program = "two_hand_carry"
+    else:
+        hands = ("right",) if x0 < -0.06 else ("left",) if x0 > 0.06 else (("right",) if rng.random() < 0.6 else ("left",))
+        program = PROGRAMS[rng.integers(len(PROGRAMS))]
+    info.update(object=oid, subject=f"s{sub + 1}", hands=list(hands), program=program, table_h=table_h)
+
+    # grasps in the object frame
+    sdf = g.sdf_grid(64)
+    grasps = {}
+    for h in hands:
+        hand = HandGeometry(body, betas, h)
+        sh = ref["shoulder"][h]
+        a_world = np.array([P0[0, 3] - sh[0], P0[1, 3] - sh[1], 0.0])
+        a_obj = P0[:3, :3].T @ (a_world / np.linalg.norm(a_world))
+        if large:
+            kind = "press"
+            a_obj = P0[:3, :3].T @ np.array([0, -1.0, 0]) * -1
+        elif obj.grasp == "flat" or extent[2] < 0.045:
+            kind = "top"
+        elif obj.grasp == "pinch":
+            kind = "pinch"
+        else:
+            kind = "power" if rng.random() < 0.8 else "top"
+        gr = synthesize_grasp(hand, sdf, extent, kind, a_obj, rng)
+        if gr is None:
+            info["reject"] = "grasp"
+            return None, info
+        grasps[h] = gr
+    if large:
+        # both palms on the sides: the right hand on the body's right side (-x)
+        pass
+    info["grasp"] = {h: {"kind": gr.kind, "contacts": gr.contacts, "pen_mm": gr.penetration * 1000} for h, gr in grasps.items()}
+
+    # timeline
+    idle0 = rng.uniform(0.2, 0.6)
+    reach = rng.uniform(0.7, 1.2)
+    t_grasp = idle0 + reach
+    prim = grasps[hands[-1]]
+    off = P0[:3, 3] - (P0 @ _T(prim.R_ow, prim.t_ow))[:3, 3]
+    off[2] = 0.0 if large else off[2]
+    keys, t_place, shake = _program_keys(rng, program, P0, t_grasp, ref, hands[-1], off)
+    t_release = t_place + rng.uniform(0.1, 0.25)
+    retreat = rng.uniform(0.7, 1.1)
+    t_end = t_release + retreat + rng.uniform(0.2, 0.5)
+    if t_end > 12.0:
+        info["reject"] = "too long"
+        return None, info
+    times = np.arange(int(np.floor(t_end * FPS)) + 1) / FPS
+    T = len(times)
+    P = interpolate_keys(keys, times)
+    if shake is not None:
+        ts, te, freq, amp, d = shake
+        m = (times > ts) & (times < te)
+        env = np.sin(np.pi * (times[m] - ts) / (te - ts)) ** 2
+        P[m, :3, 3] += (amp * env * np.sin(2 * np.pi * freq * (times[m] - ts)))[:, None] * d
+    held = (times >= t_grasp) & (times <= t_release)
+
+    # wrist targets
+    wpos = torch.zeros(T, 2, 3)
+    wrot = torch.eye(3).repeat(T, 2, 1, 1)
+    ww = torch.zeros(T, 2)
+    hands_aa = np.zeros((T, 30, 3))
+    for hi, side in enumerate(("left", "right")):
+        axes = joint_axes(side)
+        relaxed = np.array([RELAXED[k] for _ in FINGERS for k in range(3)]) * rng.uniform(0.5, 0.9)
+        relaxed[12:] = np.array([0.2, 0.2, 0.2])
+        hands_aa[:, 15 * hi:15 * hi + 15] = relaxed[:, None] * axes
+        if side not in grasps:
+            continue
+        gr = grasps[side]
+        G = _T(gr.R_ow, gr.t_ow)
+        W_hold = P @ G  # (T, 4, 4) wrist in the world while held
+        rest = wrist0[0, hi].numpy()
+        n_obj = gr.R_ow @ np.array([0, -1.0, 0])
+        pre = P[0] @ _T(np.eye(3), -0.08 * n_obj + np.array([0, 0, 0.03])) @ G
+        t_pre = t_grasp - 0.3
+        rest_w = np.array(rest)
+        k_app = [(idle0, rest_w), (t_pre, pre), (t_grasp, W_hold[held][0])]
+        k_ret = [(t_release, W_hold[held][-1]),
+                 (t_release + 0.3, P[-1] @ _T(np.eye(3), -0.08 * n_obj + np.array([0, 0, 0.03])) @ G),
+                 (t_release + retreat, rest_w)]
+        Wt = np.zeros((T, 4, 4))
+        app = times < t_grasp
+        ret = times > t_release
+        Wt[app] = interpolate_keys(k_app, times[app])
+        Wt[held] = W_hold[held]
+        Wt[ret] = interpolate_keys(k_ret, times[ret])
+        wpos[:, hi] = torch.as_tensor(Wt[:, :3, 3], dtype=torch.float32)
+        wrot[:, hi] = torch.as_tensor(Wt[:, :3, :3], dtype=torch.float32)
+        wgt = np.ones(T)
+        wgt[held] = 4.0  # held: the object will follow the reached wrist, so keep it on target
+        wgt[times < idle0] = 0
+        wgt[times > t_release + retreat] = 0
+        ww[:, hi] = torch.as_tensor(wgt, dtype=torch.float32)
+        # fingers: open while reaching, close over 0.2 s at the grasp, open at release, relax after
+        open_ = np.array([0.15, 0.15, 0.1] * 4 + [-0.2, 0.1, 0.1])
+        grasp_th = np.linalg.norm(gr.fingers, axis=1) * np.sign((gr.fingers * axes).sum(1))
+        th = np.zeros((T, 15))
+        for f, tt in enumerate(times):
+            if tt < t_pre:
+                w = _minjerk((tt - idle0) / max(t_pre - idle0, 1e-6))
+                th[f] = relaxed * (1 - w) + open_ * w
+            elif tt < t_grasp - 0.2:
+                th[f] = open_
+            elif tt <= t_release:
+                w = _minjerk((tt - (t_grasp - 0.2)) / 0.2)
+                th[f] = open_ * (1 - w) + grasp_th * w
+            else:
+                w = _minjerk((tt - t_release) / 0.25)
+                w2 = _minjerk((tt - t_release - 0.25) / max(retreat - 0.25, 1e-6))
+                th[f] = (grasp_th * (1 - w) + open_ * w) * (1 - w2) + relaxed * w2
+        hands_aa[:, 15 * hi:15 * hi + 15] = th[:, :, None] * axes
+    look = torch.as_tensor(P[:, :3, 3] + P[:, :3, :3] @ g.centroid, dtype=torch.float32)
+    tg = IKTargets(wpos, wrot, ww, look, torch.as_tensor(hands_aa, dtype=torch.float32))
+    low = torch.as_tensor(wpos[:, :, 2].min(1).values < 0.8 * height / 1.7)
+    ctx = dict(T=T, tg=tg, low=low, bt=bt, held=held, grasps=grasps, hands=hands, P=P, sdf=sdf, sub=sub,
+               betas=betas, oid=oid, program=program, table_h=table_h, rng=rng, ww=ww, seed=seed, index=index)
+    return ctx, info
+
+
+def finish_clip(ctx: dict, res, body: BodyModel, info: dict) -> tuple[Clip | None, dict]:
+    """After the IK: gate, object re-derived from the reached wrist, world placement."""
+    T, held, grasps, hands, P, sdf, rng = (ctx[k] for k in ("T", "held", "grasps", "hands", "P", "sdf", "rng"))
+    bt, betas, oid, program, table_h, ww = (ctx[k] for k in ("bt", "betas", "oid", "program", "table_h", "ww"))
+    seed, index, sub = ctx["seed"], ctx["index"], ctx["sub"]
+    err = res.wrist_err.numpy()
+    info["wrist_err_mm"] = float(err.max() * 1000)
+    info["wrist_err_held_mm"] = float(err[held].max() * 1000)
+    info["wrist_err_mean_mm"] = float(err[ww.numpy() > 0].mean() * 1000)
+    info["wrist_err_onset_mm"] = float(max(err[held][:2].max(), err[held][-2:].max()) * 1000)
+    info["wrist_rot_err_deg"] = float(np.degrees(res.wrist_rot_err.numpy().max()))
+    info["worst_frame"] = int(err.max(1).argmax())
+    info["frames"] = T
+    if err[held].max() > 0.02 or err.max() > 0.05:
+        info["reject"] = f"ik (wrist error {err.max() * 1000:.0f} mm)"
+        return None, info
+
+    # the object follows the reached wrist while held (no sliding by construction)
+    rm = axis_angle_to_matrix(res.poses)
+    with torch.no_grad():
+        out = body(rm, bt.expand(T, -1), res.transl, vertices="all")
+    A = out.transforms.numpy()
+    prim = hands[-1]
+    pi = 0 if prim == "left" else 1
+    Ginv = np.linalg.inv(_T(grasps[prim].R_ow, grasps[prim].t_ow))
+    wid = J["left_wrist"] if prim == "left" else J["right_wrist"]
+    Wr = A[:, wid].copy()
+    Wr[:, :3, 3] = out.joints[:, wid].numpy()  # the reached wrist joint (transforms hold R, t of x -> Rx + t)
+    P_final = P.copy()
+    P_final[held] = Wr[held] @ Ginv
+    obj_rot, obj_tr = P_final[:, :3, :3], P_final[:, :3, 3]
+
+    # quality gate on the grid SDF (fast) of the object
+    V = out.vertices.numpy()
+    clip_info = gate(body, V, out.joints.numpy(), obj_rot, obj_tr, sdf, held, grasps)
+    info.update(clip_info)
+    if clip_info.get("reject"):
+        info["reject"] = clip_info["reject"]
+        return None, info
+
+    # a random world placement (the loader puts windows in the canonical frame)
+    heading = rng.uniform(-np.pi, np.pi)
+    Rz = _rot([0, 0, 1], heading)
+    d = np.array([*rng.uniform(-2, 2, 2), 0.0])
+    J0 = body.rest_joints(bt)[0, 0].numpy()
+    go = Rz[None] @ rm[:, 0].numpy()
+    transl = (res.transl.numpy() + J0) @ Rz.T + d - J0
+    poses = res.poses.numpy().copy()
+    poses[:, 0] = matrix_to_axis_angle(torch.as_tensor(go, dtype=torch.float32)).numpy()
+    clip = Clip(f"c{seed:03d}_{index:06d}", oid, f"s{sub + 1}", "neutral", betas, FPS, transl.astype(np.float32),
+                poses.astype(np.float32), (Rz[None] @ obj_rot).astype(np.float32),
+                (obj_tr @ Rz.T + d).astype(np.float32), clip_info.pop("contact_labels"),
+                extra={"program": program, "hands": "+".join(hands), "table_h": table_h,
+                       "generator_version": GENERATOR_VERSION})
+    info.pop("contact_labels", None)
+    return clip, info
+
+
+def gate(body: BodyModel, V, joints, obj_rot, obj_tr, sdf, held, grasps) -> dict:
+    """Plausibility checks on the grid SDF; thresholds from the data issue's targets."""
+    T = V.shape[0]
+    res: dict = {}
+    local = lambda pts: np.einsum("tji,tkj->tki", obj_rot, pts - obj_tr[:, None])  # noqa: E731
+    q = lambda p: sdf.query(torch.as_tensor(p, dtype=torch.float32)).numpy()  # noqa: E731
+    contact = np.zeros((T, 2), bool)
+    pen = []
+    slide = []
+    for hi, side in enumerate(("left", "right")):
+        ids = body.vertex_set(f"{side}_hand").numpy()
+        lv = local(V[:, ids])
+        d = q(lv)
+        contact[:, hi] = d.min(1) < 0.01
+        pen.append(np.maximum(-d.min(1), 0)[d.min(1) < 0.02])
+        if side in grasps:
+            both = held[1:] & held[:-1]
+            touch = (d[1:] < 0.005) & (d[:-1] < 0.005) & both[:, None]
+            if touch.any():
+                slide.append((np.linalg.norm(lv[1:] - lv[:-1], axis=-1)[touch]))
+    pen = np.concatenate(pen) if pen else np.zeros(1)
+    pen = pen if len(pen) else np.zeros(1)
+    res["pen_p95_mm"] = float(np.percentile(pen, 95) * 1000)
+    res["sliding_mm_s"] = float(np.concatenate(slide).mean() * 1000 * FPS) if slide else 0.0
+    # body (not hands) vs object
+    others = np.setdiff1d(np.arange(V.shape[1]), body.vertex_set("hands").numpy())[::7]
+    db = q(local(V[:, others]))
+    res["body_pen_mm"] = float(np.maximum(-db.min(1), 0).max() * 1000)
+    # support: the object moves only when held
+    moving = np.zeros(T, bool)
+    moving[1:] = np.linalg.norm(np.diff(obj_tr, axis=0), axis=1) > 1e-4
+    res["support"] = float(contact.any(1)[moving].mean()) if moving.any() else 1.0
+    feet = joints[:, [7, 8, 10, 11]]
+    low = feet[1:, :, 2] < 0.05
+    fs = np.linalg.norm(np.diff(feet[:, :, :2], axis=0), axis=-1)[low]
+    res["foot_skate_mm_s"] = float(fs.mean() * 1000 * FPS) if len(fs) else 0.0
+    res["floor_pen_mm"] = float(np.maximum(-V[:, :, 2].min(1), 0).max() * 1000)
+    res["contact_labels"] = contact
+    reasons = []
+    if res["pen_p95_mm"] > 3:
+        reasons.append("hand penetration")
+    if res["sliding_mm_s"] > 5:
+        reasons.append("sliding")
+    if res["support"] < 1.0:
+        reasons.append("unsupported object")
+    if res["foot_skate_mm_s"] > 10:
+        reasons.append("foot skating")
+    if res["floor_pen_mm"] > 10:
+        reasons.append("floor penetration")
+    if res["body_pen_mm"] > 15:
+        reasons.append("body-object penetration")
+    if reasons:
+        res["reject"] = ", ".join(reasons)
+    return res
+
+
+# --- the command ---
+def _worker(args):
+    out, seed, indices, object_ids, batch = args
+    torch.set_num_threads(1)
+    body = load_body_model()
+    cat = catalogue()
+    objects = {o: cat[o] for o in object_ids}
+    geoms = {}
+    for o in object_ids:
+        m = catalogue_mesh(o)
+        geoms[o] = object_from_arrays(m.vertices, m.faces, o)
+    results, todo = [], []
+    for i in indices:
+        path = Path(out) / "clips" / f"c{seed:03d}_{i:06d}.npz"
+        if path.exists():
+            continue
+        todo.append(i)
+    for b in range(0, len(todo), batch):
+        t = time.time()
+        group = todo[b:b + batch]
+        made = make_clips(group, seed, body, objects, geoms)
+        dt = (time.time() - t) / len(group)
+        with open(Path(out) / "logs" / f"{os.getpid()}.jsonl", "a") as f:
+            for i, (clip, info) in zip(group, made):
+                info["seconds"] = dt
+                if clip is not None:
+                    clip.save(Path(out) / "clips" / f"c{seed:03d}_{i:06d}.npz")
+                info.pop("grasp", None)
+                f.write(json.dumps(info, default=float) + "\n")
+                results.append(info)
+    return results
+
+
+def synth(out: str | Path, clips: int, seed: int = 0, workers: int = 2, objects: list[str] | None = None,
+          batch: int = 8, progress=print) -> Path:
+    """Generate ``clips`` attempts (kept clips are fewer: the gate rejects some)."""
+    import multiprocessing as mp
+
+    out = Path(out)
+    (out / "clips").mkdir(parents=True, exist_ok=True)
+    (out / "logs").mkdir(exist_ok=True)
+    (out / "objects").mkdir(exist_ok=True)
+    cat = catalogue()
+    ids = objects or sorted(cat)
+    reg = {}
+    for o in ids:
+        f = out / "objects" / f"{o}.ply"
+        if not f.exists():
+            catalogue_mesh(o).export(f)
+        reg[o] = {"file": f"objects/{o}.ply", "source": cat[o].source, "license": cat[o].license, "grasp": cat[o].grasp}
+    write_objects_json(out, reg)
+    chunks = [list(range(k, clips, workers * 4)) for k in range(workers * 4)]
+    t0 = time.time()
+    done = 0
+    if workers <= 1:
+        it = map(_worker, [(str(out), seed, c, ids, batch) for c in chunks])
+    else:
+        pool = mp.get_context("fork").Pool(workers)
+        it = pool.imap_unordered(_worker, [(str(out), seed, c, ids, batch) for c in chunks])
+    for res in it:
+        done += len(res)
+        kept = sum(1 for r in res if "reject" not in r)
+        progress(f"[synth] {done}/{clips} attempted in this run (+{kept} kept of {len(res)}), {time.time() - t0:.0f} s")
+    if workers > 1:
+        pool.close()
+        pool.join()
+    write_manifest(out, seed)
+    return out
+
+
+def write_manifest(out: Path, seed: int) -> dict:
+    """split.json (unseen objects, unseen subjects, train/val) and manifest.json with statistics."""
+    from .clips import Clip
+
+    logs = []
+    for f in (out / "logs").glob("*.jsonl"):
+        logs += [json.loads(l) for l in f.read_text().splitlines() if l.strip()]
+    kept = {l["index"]: l for l in logs if "reject" not in l}
+    files = sorted((out / "clips").glob("*.npz"))
+    split = {"train": [], "val": [], "test_objects": [], "test_subjects": []}
+    stats = {"programs": {}, "hands": {"one": 0, "two": 0}, "contact_frames": 0, "frames": 0}
+    for f in files:
+        c = Clip.load(f)
+        cid = c.clip_id
+        if c.object_id in HELD_OUT:
+            split["test_objects"].append(cid)
+        elif c.subject in TEST_SUBJECTS:
+            split["test_subjects"].append(cid)
+        elif int(cid.split("_")[1]) % 20 == 0:
+            split["val"].append(cid)
+        else:
+            split["train"].append(cid)
+        p = str(c.extra.get("program", "?"))
+        stats["programs"][p] = stats["programs"].get(p, 0) + 1
+        stats["hands"]["two" if "+" in str(c.extra.get("hands", "")) else "one"] += 1
+        stats["frames"] += c.frames
+        stats["contact_frames"] += int(c.contact.any(1).sum()) if c.contact is not None else 0
+    (out / "split.json").write_text(json.dumps(split))
+    rejects = {}
+    for l in logs:
+        if "reject" in l:
+            key = l["reject"].split(" (")[0]
+            rejects[key] = rejects.get(key, 0) + 1
+    metric_keys = ("pen_p95_mm", "sliding_mm_s", "support", "foot_skate_mm_s", "floor_pen_mm", "body_pen_mm", "wrist_err_mm", "seconds")
+    dist = {}
+    for k in metric_keys:
+        v = np.array([l[k] for l in kept.values() if k in l], float)
+        if len(v):
+            dist[k] = {"mean": float(v.mean()), "p50": float(np.median(v)), "p95": float(np.percentile(v, 95)), "max": float(v.max())}
+    manifest = {
+        "generator_version": GENERATOR_VERSION, "seed": seed, "fps": FPS, "clips": len(files),
+        "attempts": len(logs), "rejected": len(logs) - len(kept), "reject_reasons": rejects,
+        "windows_30_stride_15": int(sum(max(0, (Clip.load(f).frames - 30) // 15 + 1) for f in files)),
+        "split_sizes": {k: len(v) for k, v in split.items()}, "statistics": stats,
+        "contact_ratio": stats["contact_frames"] / max(stats["frames"], 1), "kept_metrics": dist,
+        "held_out_objects": list(HELD_OUT), "test_subjects": list(TEST_SUBJECTS),
+    }
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    return manifest
