@@ -380,6 +380,7 @@ def finish_clip(ctx: dict, res, body: BodyModel, info: dict) -> tuple[Clip | Non
     # quality gate on the grid SDF (fast) of the object
     V = out.vertices.numpy()
     clip_info = gate(body, V, out.joints.numpy(), obj_rot, obj_tr, sdf, held, grasps)
+    contact = clip_info.pop("contact_labels")
     info.update(clip_info)
     if clip_info.get("reject"):
         info["reject"] = clip_info["reject"]
@@ -396,10 +397,9 @@ def finish_clip(ctx: dict, res, body: BodyModel, info: dict) -> tuple[Clip | Non
     poses[:, 0] = matrix_to_axis_angle(torch.as_tensor(go, dtype=torch.float32)).numpy()
     clip = Clip(f"c{seed:03d}_{index:06d}", oid, f"s{sub + 1}", "neutral", betas, FPS, transl.astype(np.float32),
                 poses.astype(np.float32), (Rz[None] @ obj_rot).astype(np.float32),
-                (obj_tr @ Rz.T + d).astype(np.float32), clip_info.pop("contact_labels"),
+                (obj_tr @ Rz.T + d).astype(np.float32), contact,
                 extra={"program": program, "hands": "+".join(hands), "table_h": table_h,
                        "generator_version": GENERATOR_VERSION})
-    info.pop("contact_labels", None)
     return clip, info
 
 
