@@ -73,6 +73,15 @@ def _cmd_synth(args) -> int:
     return 0
 
 
+def _cmd_prepare(args) -> int:
+    from .data.external import prepare_arctic, prepare_grab
+
+    fn = prepare_grab if args.dataset == "grab" else prepare_arctic
+    out = fn(args.root, args.out, body_path=args.body, trust=args.trust_dataset)
+    print(f"wrote {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="diffgrasp", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -113,6 +122,15 @@ def build_parser() -> argparse.ArgumentParser:
     sy.add_argument("--batch", type=int, default=8, help="clips solved together by one IK call")
     sy.add_argument("--objects", default=None, help="comma-separated catalogue ids (default: all)")
     sy.set_defaults(func=_cmd_synth)
+
+    pr = sub.add_parser("prepare", help="convert your own GRAB or ARCTIC copy to training clips")
+    pr.add_argument("dataset", choices=["grab", "arctic"])
+    pr.add_argument("--root", required=True, help="the dataset folder you downloaded")
+    pr.add_argument("--out", required=True)
+    pr.add_argument("--body", default=None, help="folder with the real SMPL-X files (the subjects' templates need them)")
+    pr.add_argument("--trust-dataset", action="store_true",
+                    help="allow unpickling the dataset's files (only under --root)")
+    pr.set_defaults(func=_cmd_prepare)
 
     fx = sub.add_parser("make-fixture", help="write the tiny test dataset (a body carrying a box)")
     fx.add_argument("--out", required=True)

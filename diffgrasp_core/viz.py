@@ -149,3 +149,50 @@ def _shade_colored(ax, verts, faces, colors, view, up):
     ax.set_ylim(xy[..., 1].min() - 0.05, xy[..., 1].max() + 0.05)
     ax.set_aspect("equal")
     ax.axis("off")
+
+
+def render_clip_gif(model, clip, mesh, out_path: str | Path, every: int = 2, size: float = 3.2) -> Path:
+    """An animated GIF of one clip (every ``every``-th frame), the same shading as the sheets."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch
+    from PIL import Image
+
+    from .rotations import axis_angle_to_matrix
+
+    idx = np.arange(0, clip.frames, every)
+    rm = axis_angle_to_matrix(torch.as_tensor(clip.poses[idx]))
+    with torch.no_grad():
+        V = model(rm, torch.as_tensor(clip.betas)[None].expand(len(idx), -1), torch.as_tensor(clip.transl[idx]),
+                  vertices="all").vertices.numpy()
+    faces = model.faces.numpy()
+    fwd = rm[0, 0][:, 2].numpy()
+    fwd[2] = 0
+    fwd /= np.linalg.norm(fwd) + 1e-9
+    view = fwd + np.cross(np.array([0, 0, 1.0]), fwd) * 0.8 + np.array([0, 0, 0.45])
+    allf = np.concatenate([faces, mesh.faces + V.shape[1]])
+    cols = np.concatenate([np.tile([0.75, 0.62, 0.52], (len(faces), 1)), np.tile([0.35, 0.55, 0.85], (len(mesh.faces), 1))])
+    frames = []
+    lims = None
+    for c, f in enumerate(idx):
+        fig, ax = plt.subplots(figsize=(size, size * 1.3))
+        ov = mesh.vertices @ clip.obj_rot[f].T + clip.obj_transl[f]
+        _shade_colored(ax, np.concatenate([V[c], ov]), allf, cols, view, np.array([0, 0, 1.0]))
+        if lims is None:
+            lims = (ax.get_xlim(), ax.get_ylim())
+        ax.set_xlim(*lims[0])
+        ax.set_ylim(*lims[1])
+        ax.set_title(f"{clip.object_id} t={f / clip.fps:.1f}s", fontsize=7)
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=60)
+        plt.close(fig)
+        buf.seek(0)
+        frames.append(Image.open(buf).convert("P", palette=Image.ADAPTIVE))
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    frames[0].save(out, save_all=True, append_images=frames[1:], duration=int(1000 * every / clip.fps), loop=0)
+    return out

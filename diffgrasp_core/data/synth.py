@@ -460,41 +460,56 @@ def gate(body: BodyModel, V, joints, obj_rot, obj_tr, sdf, held, grasps) -> dict
 
 
 # --- the command ---
-def _worker(args):
-    out, seed, indices, object_ids, batch = args
+_W: dict = {}
+
+
+def _init_worker(out: str, object_ids: list[str]) -> None:
+    """Per process: the body, the catalogue and each object's geometry, with SDF grids cached
+    on disk next to the meshes (shared by processes and by resumed runs)."""
     torch.set_num_threads(1)
-    body = load_body_model()
     cat = catalogue()
-    objects = {o: cat[o] for o in object_ids}
+    _W["body"] = load_body_model()
+    _W["objects"] = {o: cat[o] for o in object_ids}
     geoms = {}
     for o in object_ids:
         m = catalogue_mesh(o)
-        geoms[o] = object_from_arrays(m.vertices, m.faces, o)
-    results, todo = [], []
-    for i in indices:
-        path = Path(out) / "clips" / f"c{seed:03d}_{i:06d}.npz"
-        if path.exists():
-            continue
-        todo.append(i)
-    for b in range(0, len(todo), batch):
-        t = time.time()
-        group = todo[b:b + batch]
-        made = make_clips(group, seed, body, objects, geoms)
-        dt = (time.time() - t) / len(group)
-        with open(Path(out) / "logs" / f"{os.getpid()}.jsonl", "a") as f:
-            for i, (clip, info) in zip(group, made):
-                info["seconds"] = dt
-                if clip is not None:
-                    clip.save(Path(out) / "clips" / f"c{seed:03d}_{i:06d}.npz")
-                info.pop("grasp", None)
-                f.write(json.dumps(info, default=float) + "\n")
-                results.append(info)
+        g = object_from_arrays(m.vertices, m.faces, o)
+        f = Path(out) / "objects" / f"{o}.sdf64.npz"
+        if f.is_file():
+            from ..geometry import SDFGrid
+
+            z = np.load(f)
+            g._sdf = SDFGrid(torch.as_tensor(z["values"]), torch.as_tensor(z["lo"]), torch.as_tensor(z["hi"]))
+        else:
+            grid = g.sdf_grid(64)
+            tmp = f.with_suffix(f".{os.getpid()}.tmp.npz")
+            np.savez(tmp, values=grid.values.numpy(), lo=grid.lo.numpy(), hi=grid.hi.numpy())
+            os.replace(tmp, f)
+        geoms[o] = g
+    _W["geoms"] = geoms
+
+
+def _run_batch(args) -> list[dict]:
+    out, seed, group = args
+    t = time.time()
+    made = make_clips(group, seed, _W["body"], _W["objects"], _W["geoms"])
+    dt = (time.time() - t) / len(group)
+    results = []
+    with open(Path(out) / "logs" / f"{os.getpid()}.jsonl", "a") as f:
+        for i, (clip, info) in zip(group, made):
+            info["seconds"] = dt
+            if clip is not None:
+                clip.save(Path(out) / "clips" / f"c{seed:03d}_{i:06d}.npz")
+            info.pop("grasp", None)
+            f.write(json.dumps(info, default=float) + "\n")
+            results.append(info)
     return results
 
 
 def synth(out: str | Path, clips: int, seed: int = 0, workers: int = 2, objects: list[str] | None = None,
           batch: int = 8, progress=print) -> Path:
-    """Generate ``clips`` attempts (kept clips are fewer: the gate rejects some)."""
+    """Generate clip attempts 0..clips-1 (kept clips are fewer: the gate rejects some). Attempts
+    already made (kept or logged as rejected) are skipped, so rerunning resumes."""
     import multiprocessing as mp
 
     out = Path(out)
@@ -503,6 +518,9 @@ def synth(out: str | Path, clips: int, seed: int = 0, workers: int = 2, objects:
     (out / "objects").mkdir(exist_ok=True)
     cat = catalogue()
     ids = objects or sorted(cat)
+    unknown = [o for o in ids if o not in cat]
+    if unknown:
+        raise ValueError(f"unknown catalogue objects: {', '.join(unknown)}")
     reg = {}
     for o in ids:
         f = out / "objects" / f"{o}.ply"
@@ -510,18 +528,27 @@ def synth(out: str | Path, clips: int, seed: int = 0, workers: int = 2, objects:
             catalogue_mesh(o).export(f)
         reg[o] = {"file": f"objects/{o}.ply", "source": cat[o].source, "license": cat[o].license, "grasp": cat[o].grasp}
     write_objects_json(out, reg)
-    chunks = [list(range(k, clips, workers * 4)) for k in range(workers * 4)]
+    done_before = set()
+    for f in (out / "logs").glob("*.jsonl"):
+        done_before |= {json.loads(l)["index"] for l in f.read_text().splitlines() if l.strip()}
+    todo = [i for i in range(clips) if i not in done_before and not (out / "clips" / f"c{seed:03d}_{i:06d}.npz").exists()]
+    groups = [todo[k:k + batch] for k in range(0, len(todo), batch)]
+    progress(f"[synth] {len(todo)} attempts to make ({clips - len(todo)} done before), {workers} processes")
     t0 = time.time()
-    done = 0
+    done = kept = 0
+    tasks = [(str(out), seed, g) for g in groups]
     if workers <= 1:
-        it = map(_worker, [(str(out), seed, c, ids, batch) for c in chunks])
+        _init_worker(str(out), ids)
+        it = map(_run_batch, tasks)
     else:
-        pool = mp.get_context("fork").Pool(workers)
-        it = pool.imap_unordered(_worker, [(str(out), seed, c, ids, batch) for c in chunks])
+        pool = mp.get_context("fork").Pool(workers, initializer=_init_worker, initargs=(str(out), ids))
+        it = pool.imap_unordered(_run_batch, tasks)
     for res in it:
         done += len(res)
-        kept = sum(1 for r in res if "reject" not in r)
-        progress(f"[synth] {done}/{clips} attempted in this run (+{kept} kept of {len(res)}), {time.time() - t0:.0f} s")
+        kept += sum(1 for r in res if "reject" not in r)
+        rate = done / max(time.time() - t0, 1e-9) * 60
+        eta = (len(todo) - done) / max(rate, 1e-9)
+        progress(f"[synth] {done}/{len(todo)} attempts, {kept} kept, {rate:.1f}/min, ETA {eta:.0f} min")
     if workers > 1:
         pool.close()
         pool.join()

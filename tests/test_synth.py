@@ -1,0 +1,70 @@
+"""The synthetic generator: grasps close on the surface, IK reaches, clips pass the gate, the
+command is resumable and deterministic, and its output feeds the training data loader."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from diffgrasp_core.body.model import load_body_model
+from diffgrasp_core.data.hand import HandGeometry, synthesize_grasp
+from diffgrasp_core.data.objects import HELD_OUT, catalogue, catalogue_mesh
+from diffgrasp_core.geometry import object_from_arrays
+
+
+@pytest.fixture(scope="module")
+def body():
+    return load_body_model()
+
+
+def test_catalogue_and_held_out_objects():
+    cat = catalogue()
+    assert len(cat) >= 60 and all(h in cat for h in HELD_OUT)
+    assert {o.grasp for o in cat.values()} >= {"power", "flat", "large", "pinch"}
+    for oid in ("ycb_025_mug", "phone", "toothbrush"):
+        m = catalogue_mesh(oid)
+        assert abs(m.vertices[:, 2].min()) < 1e-9 and np.ptp(m.vertices, 0).max() < 0.5  # on its base, metres
+    assert all(o.license in ("CC-BY-4.0", "CC0-1.0") for o in cat.values())
+
+
+@pytest.mark.parametrize("oid,kind", [("bottle", "power"), ("ycb_013_apple", "power"), ("phone", "top")])
+def test_grasps_touch_without_penetrating(body, oid, kind):
+    m = catalogue_mesh(oid)
+    g = object_from_arrays(m.vertices, m.faces, oid)
+    sdf = g.sdf_grid(64)
+    for side, approach in (("right", np.array([0.0, 1.0, 0.0])), ("left", np.array([0.3, 1.0, 0.0]))):
+        hand = HandGeometry(body, np.zeros(10), side)
+        gr = synthesize_grasp(hand, sdf, np.ptp(m.vertices, 0), kind, approach, np.random.default_rng(0))
+        assert gr is not None, (oid, side)
+        # the exact SDF agrees with the grid: nothing deeper than 2 mm, many vertices on the surface
+        loc = hand.local_aa(torch.as_tensor(gr.fingers, dtype=torch.float32)[None])[0].numpy()
+        exact = g.exact_sdf(loc @ gr.R_ow.T + gr.t_ow)
+        assert exact.min() > -0.0025 and (exact < 0.003).sum() > 20 and gr.contacts >= 3
+
+
+def test_synth_command_resumable_deterministic_and_loadable(tmp_path):
+    from diffgrasp_core.data.clips import Clip
+    from diffgrasp_core.data.dataset import WindowDataset
+    from diffgrasp_core.data.synth import synth
+
+    out = synth(tmp_path / "a", clips=3, seed=7, workers=1, batch=3, objects=["bottle", "ycb_013_apple"],
+                progress=lambda *a: None)
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["attempts"] == 3 and m["clips"] + m["rejected"] == 3 and m["clips"] >= 1
+    files = sorted((out / "clips").glob("*.npz"))
+    mtimes = [f.stat().st_mtime for f in files]
+    synth(out, clips=3, seed=7, workers=1, batch=3, objects=["bottle", "ycb_013_apple"], progress=lambda *a: None)
+    assert [f.stat().st_mtime for f in files] == mtimes  # resumed: nothing regenerated
+    c = Clip.load(files[0])
+    assert c.fps == 15.0 and 4 <= c.frames / 15 <= 12.5 and c.contact is not None and c.contact.any()
+    # the same seed and index give the same clip
+    out_b = synth(tmp_path / "b", clips=1, seed=7, workers=1, batch=1, objects=["bottle", "ycb_013_apple"],
+                  progress=lambda *a: None)
+    fb = sorted((out_b / "clips").glob("*.npz"))
+    if fb and (out / "clips" / fb[0].name).exists():
+        assert np.allclose(Clip.load(fb[0]).poses, Clip.load(out / "clips" / fb[0].name).poses, atol=1e-5)
+    split = json.loads((out / "split.json").read_text())
+    name = next(k for k, v in split.items() if v)
+    ds = WindowDataset(out, name, cache_dir=tmp_path / "cache")
+    it = ds[0]
+    assert it["motion"].shape == (30, 339) and torch.isfinite(it["motion"]).all()
