@@ -128,15 +128,19 @@ def train(cfg: TrainConfig, progress=print) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     say = progress if rank == 0 else (lambda *a, **k: None)
     cfg_path = out / "train_config.json"
-    if cfg_path.exists():
+    if rank > 0:  # rank 0 checks and writes the run's settings; the others wait for it
+        torch.distributed.barrier()
+    elif cfg_path.exists():
         old = json.loads(cfg_path.read_text())
         keep = ("steps", "log_every", "ckpt_every", "val_every", "workers")
         a = {k: v for k, v in old.items() if k not in keep}
         b = {k: v for k, v in json.loads(json.dumps(cfg.to_dict())).items() if k not in keep}
         if a != b:
             raise SystemExit(f"error: {out} holds a run with other settings ({cfg_path}); use another --out")
-    elif rank == 0:
+    else:
         cfg_path.write_text(json.dumps(cfg.to_dict(), indent=1))
+    if rank == 0 and ws > 1:
+        torch.distributed.barrier()
 
     body = load_body_model(cfg.body).to(device)
     net_cfg = NetworkConfig.preset(cfg.preset, frames=cfg.window, **(cfg.net_overrides or {}))

@@ -83,6 +83,40 @@ def render_body_sheet(model, out_path: str | Path, betas=None) -> Path:
     return out
 
 
+def _table_mesh(clip, forward=None):
+    """A table top (60 x 45 cm slab, 3 cm thick) under the object's starting pose, for pictures of
+    synthetic clips (their object starts on a table whose top is the object's base)."""
+    import trimesh
+
+    if "table_h" not in clip.extra:
+        return None
+    top = float(clip.obj_transl[0][2])
+    m = trimesh.creation.box(extents=(0.6, 0.45, 0.03))
+    if forward is not None:  # the table extends away from the body, its near edge by the object
+        a = float(np.arctan2(forward[1], forward[0]))
+        m.apply_transform(trimesh.transformations.rotation_matrix(a + np.pi / 2, [0, 0, 1]))
+        c = np.asarray(clip.obj_transl[0][:2]) + 0.16 * np.asarray(forward[:2])
+    else:
+        c = clip.obj_transl[0][:2]
+    m.apply_translation([c[0], c[1], top - 0.015 - 0.001])
+    return m
+
+
+def _scene(V, faces, clip, mesh, f, table):
+    """Body + object (+ table) vertices, faces and colours of frame f."""
+    ov = mesh.vertices @ clip.obj_rot[f].T + clip.obj_transl[f]
+    parts = [(V, faces, [0.75, 0.62, 0.52]), (ov, mesh.faces, [0.35, 0.55, 0.85])]
+    if table is not None:
+        parts.append((table.vertices, table.faces, [0.6, 0.6, 0.6]))
+    verts, fs, cols, n = [], [], [], 0
+    for v, fc, col in parts:
+        verts.append(v)
+        fs.append(np.asarray(fc) + n)
+        cols.append(np.tile(col, (len(fc), 1)))
+        n += len(v)
+    return np.concatenate(verts), np.concatenate(fs), np.concatenate(cols)
+
+
 def render_clip_sheet(model, clips_and_meshes, out_path: str | Path, frames_per_clip: int = 5, table=True) -> Path:
     """A contact sheet: rows = clips, columns = evenly spaced frames. ``clips_and_meshes``:
     [(Clip, trimesh.Trimesh)] in world z-up; drawn from the front-right, 3/4 view."""
@@ -109,11 +143,9 @@ def render_clip_sheet(model, clips_and_meshes, out_path: str | Path, frames_per_
         fwd /= np.linalg.norm(fwd) + 1e-9
         side = np.cross(np.array([0, 0, 1.0]), fwd)
         view = fwd * 1.0 + side * 0.8 + np.array([0, 0, 0.45])
+        tab = _table_mesh(clip, fwd) if table else None
         for c, f in enumerate(idx):
-            ov = mesh.vertices @ clip.obj_rot[f].T + clip.obj_transl[f]
-            allv = np.concatenate([V[c], ov])
-            allf = np.concatenate([faces, mesh.faces + V.shape[1]])
-            cols = np.concatenate([np.tile([0.75, 0.62, 0.52], (len(faces), 1)), np.tile([0.35, 0.55, 0.85], (len(mesh.faces), 1))])
+            allv, allf, cols = _scene(V[c], faces, clip, mesh, f, tab)
             _shade_colored(axes[r, c], allv, allf, cols, view, np.array([0, 0, 1.0]))
             title = f"{clip.object_id[:22]} t={f / clip.fps:.1f}s" if c == 0 else f"t={f / clip.fps:.1f}s"
             if clip.contact is not None:
@@ -174,14 +206,13 @@ def render_clip_gif(model, clip, mesh, out_path: str | Path, every: int = 2, siz
     fwd[2] = 0
     fwd /= np.linalg.norm(fwd) + 1e-9
     view = fwd + np.cross(np.array([0, 0, 1.0]), fwd) * 0.8 + np.array([0, 0, 0.45])
-    allf = np.concatenate([faces, mesh.faces + V.shape[1]])
-    cols = np.concatenate([np.tile([0.75, 0.62, 0.52], (len(faces), 1)), np.tile([0.35, 0.55, 0.85], (len(mesh.faces), 1))])
+    tab = _table_mesh(clip, fwd)
     frames = []
     lims = None
     for c, f in enumerate(idx):
         fig, ax = plt.subplots(figsize=(size, size * 1.3))
-        ov = mesh.vertices @ clip.obj_rot[f].T + clip.obj_transl[f]
-        _shade_colored(ax, np.concatenate([V[c], ov]), allf, cols, view, np.array([0, 0, 1.0]))
+        allv, allf, cols = _scene(V[c], faces, clip, mesh, f, tab)
+        _shade_colored(ax, allv, allf, cols, view, np.array([0, 0, 1.0]))
         if lims is None:
             lims = (ax.get_xlim(), ax.get_ylim())
         ax.set_xlim(*lims[0])

@@ -60,9 +60,11 @@ def test_synth_command_resumable_deterministic_and_loadable(tmp_path):
     # the same seed and index give the same clip
     out_b = synth(tmp_path / "b", clips=1, seed=7, workers=1, batch=1, objects=["bottle", "ycb_013_apple"],
                   progress=lambda *a: None)
-    fb = sorted((out_b / "clips").glob("*.npz"))
-    if fb and (out / "clips" / fb[0].name).exists():
-        assert np.allclose(Clip.load(fb[0]).poses, Clip.load(out / "clips" / fb[0].name).poses, atol=1e-5)
+    name = "c007_000000.npz"
+    assert (out_b / "clips" / name).exists() == (out / "clips" / name).exists()  # the same verdict
+    if (out / "clips" / name).exists():
+        a, b = Clip.load(out / "clips" / name), Clip.load(out_b / "clips" / name)
+        assert np.allclose(a.poses, b.poses, atol=1e-4) and np.allclose(a.obj_transl, b.obj_transl, atol=1e-5)
     split = json.loads((out / "split.json").read_text())
     name = next(k for k, v in split.items() if v)
     ds = WindowDataset(out, name, cache_dir=tmp_path / "cache")

@@ -89,13 +89,15 @@ class WindowDataset(torch.utils.data.Dataset):
                 g = self.objects[o]
                 h = hashlib.sha1(g.vertices.tobytes() + g.faces.tobytes() + str(self._sdf_resolution).encode()).hexdigest()[:16]
                 f = self.cache_dir / f"sdf_{o}_{h}.npz"
-                if f.is_file():
-                    z = np.load(f)
-                    v, lo, hi = z["values"], z["lo"], z["hi"]
-                else:
+                try:
+                    with np.load(f) as z:
+                        v, lo, hi = z["values"], z["lo"], z["hi"]
+                except (OSError, ValueError, KeyError, EOFError):  # absent, or partly written
                     grid = g.sdf_grid(self._sdf_resolution)
                     v, lo, hi = grid.values.numpy(), grid.lo.numpy(), grid.hi.numpy()
-                    np.savez(f, values=v, lo=lo, hi=hi)
+                    tmp = f.with_suffix(f".{os.getpid()}.tmp.npz")
+                    np.savez(tmp, values=v, lo=lo, hi=hi)
+                    os.replace(tmp, f)  # atomic: processes sharing the cache never see half a file
                 vals.append(torch.as_tensor(v))
                 los.append(torch.as_tensor(lo))
                 his.append(torch.as_tensor(hi))

@@ -93,7 +93,9 @@ def initial_stance(body: BodyModel, betas: torch.Tensor):
 def solve_ik(body: BodyModel, betas: torch.Tensor, tg: IKTargets, iters: int = 200, lr: float = 0.03,
              stoop: torch.Tensor | None = None, segment: torch.Tensor | None = None) -> IKResult:
     """betas (T, 10) per frame; several clips may be solved at once, concatenated along the
-    frames, with ``segment`` (T,) naming each frame's clip (smoothness stops at boundaries);
+    frames, with ``segment`` (T,) naming each frame's clip (smoothness stops at boundaries).
+    Every term is a plain sum over frames and Adam works per element, so a clip's solution does
+    not depend on which clips share the batch;
     ``stoop`` (T,) bool starts those frames bent forward (low targets)."""
     T = tg.wrist_pos.shape[0]
     go0 = X90
@@ -136,45 +138,45 @@ def solve_ik(body: BodyModel, betas: torch.Tensor, tg: IKTargets, iters: int = 2
         wr = A[:, wrist_ids, :3, :3]
         e_pos = ((wp - tg.wrist_pos) ** 2).sum(-1)
         e_rot = ((wr - tg.wrist_rot) ** 2).sum((-1, -2))
-        loss = (tg.wrist_w * (1500 * e_pos + 1.0 * e_rot)).sum() / T
-        loss = loss + 30000 * ((jts[:, feet_ids] - feet0) ** 2).sum() / T
+        loss = (tg.wrist_w * (1500 * e_pos + 1.0 * e_rot)).sum()
+        loss = loss + 30000 * ((jts[:, feet_ids] - feet0) ** 2).sum()
         ank = A[:, [J["left_ankle"], J["right_ankle"]], :3, :3]
         ank0 = X90.expand_as(ank)
-        loss = loss + 60 * ((ank - ank0) ** 2).sum() / T
+        loss = loss + 60 * ((ank - ank0) ** 2).sum()
         # balance: pelvis (and chest) over the feet's midpoint, within a few cm
         mid = feet0[:, :, :2].mean(1)
         for jj, tol in ((0, 0.06), (J["spine3"], 0.14), (J["head"], 0.22)):
             off = (jts[:, jj, :2] - mid).norm(dim=-1)
-            loss = loss + 30 * ((off - tol).clamp_min(0) ** 2).sum() / T
+            loss = loss + 30 * ((off - tol).clamp_min(0) ** 2).sum()
         d = body_pose - prior
-        loss = loss + 0.5 * (pw * d ** 2).sum() / T
+        loss = loss + 0.5 * (pw * d ** 2).sum()
         for h in (0, 1):
-            loss = loss + 3.0 * (free[:, h, None, None] * d[:, arm_joints[h]] ** 2).sum() / T
+            loss = loss + 3.0 * (free[:, h, None, None] * d[:, arm_joints[h]] ** 2).sum()
         # hinges: elbows bend forward only (left: -y, right: +y), knees backward (+x)
         le, re_ = body_pose[:, J["left_elbow"] - 1], body_pose[:, J["right_elbow"] - 1]
         # (the forearm's twist about the bone, x, is pronation/supination: allowed within +-1.3 rad)
         loss = loss + 20 * ((le[:, 1].clamp_min(0)) ** 2 + (re_[:, 1].clamp_max(0)) ** 2 + le[:, 2] ** 2 + re_[:, 2] ** 2
-                            + (le[:, 0].abs() - 1.3).clamp_min(0) ** 2 + (re_[:, 0].abs() - 1.3).clamp_min(0) ** 2).sum() / T
+                            + (le[:, 0].abs() - 1.3).clamp_min(0) ** 2 + (re_[:, 0].abs() - 1.3).clamp_min(0) ** 2).sum()
         for k in ("left_knee", "right_knee"):
             kn = body_pose[:, J[k] - 1]
-            loss = loss + 20 * ((kn[:, 0].clamp_max(0)) ** 2 + kn[:, 1] ** 2 + kn[:, 2] ** 2).sum() / T
+            loss = loss + 20 * ((kn[:, 0].clamp_max(0)) ** 2 + kn[:, 1] ** 2 + kn[:, 2] ** 2).sum()
         # head looks at the target: the head's forward (+z of the body frame) toward it
         fwd = A[:, J["head"], :3, 2]
         to = torch.nn.functional.normalize(tg.look - jts[:, J["head"]], dim=-1)
-        loss = loss + 0.2 * (1 - (fwd * to).sum(-1)).sum() / T
+        loss = loss + 0.2 * (1 - (fwd * to).sum(-1)).sum()
         # the torso stays upright unless a low target asks for a stoop (no side lean)
         chest_up = A[:, J["spine3"], :3, 1]
         pelvis_up = A[:, 0, :3, 1]
-        loss = loss + 20.0 * (chest_up[:, 0] ** 2 + chest_up[:, 1].clamp_min(0) ** 2 + 0.1 * (1 - chest_up[:, 2])).sum() / T
-        loss = loss + 30.0 * (1 - pelvis_up[:, 2]).sum() / T
+        loss = loss + 20.0 * (chest_up[:, 0] ** 2 + chest_up[:, 1].clamp_min(0) ** 2 + 0.1 * (1 - chest_up[:, 2])).sum()
+        loss = loss + 30.0 * (1 - pelvis_up[:, 2]).sum()
         # smoothness
         if T >= 3:
             acc = (body_pose[2:] - 2 * body_pose[1:-1] + body_pose[:-2]) * same2[:, :, None]
-            loss = loss + 60 * (acc ** 2).sum() / T
+            loss = loss + 60 * (acc ** 2).sum()
             accr = (transl[2:] - 2 * transl[1:-1] + transl[:-2]) * same2
-            loss = loss + 2000 * (accr ** 2).sum() / T
+            loss = loss + 2000 * (accr ** 2).sum()
             acc6 = (go6[2:] - 2 * go6[1:-1] + go6[:-2]) * same2
-            loss = loss + 60 * (acc6 ** 2).sum() / T
+            loss = loss + 60 * (acc6 ** 2).sum()
         opt.zero_grad()
         loss.backward()
         opt.step()
