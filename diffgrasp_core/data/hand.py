@@ -248,7 +248,8 @@ def synthesize_grasp(hand: HandGeometry, sdf: SDFGrid, extent: np.ndarray, kind:
         else:
             raise ValueError(f"unknown grasp kind {kind!r}")
         pre = np.array([0.15, 0.15, 0.1] * 4 + [-0.2, 0.1, 0.1])  # thumb open
-        t = place_along_normal(hand, sdf, R, target, n, theta=pre)
+        # two palms on one object: a few mm of clearance absorb the second hand's IK error
+        t = place_along_normal(hand, sdf, R, target, n, theta=pre, clearance=0.004 if kind == "press" else 0.001)
         relaxed_start = pre.copy()
         if kind == "pinch":
             for fi, fname in enumerate(FINGERS):

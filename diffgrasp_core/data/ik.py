@@ -91,7 +91,8 @@ def initial_stance(body: BodyModel, betas: torch.Tensor):
 
 
 def solve_ik(body: BodyModel, betas: torch.Tensor, tg: IKTargets, iters: int = 200, lr: float = 0.03,
-             stoop: torch.Tensor | None = None, segment: torch.Tensor | None = None) -> IKResult:
+             stoop: torch.Tensor | None = None, segment: torch.Tensor | None = None,
+             init: IKResult | None = None, rot_weight: float = 1.0) -> IKResult:
     """betas (T, 10) per frame; several clips may be solved at once, concatenated along the
     frames, with ``segment`` (T,) naming each frame's clip (smoothness stops at boundaries).
     Every term is a plain sum over frames and Adam works per element, so a clip's solution does
@@ -112,9 +113,15 @@ def solve_ik(body: BodyModel, betas: torch.Tensor, tg: IKTargets, iters: int = 2
         body_pose[stoop, J["spine2"] - 1, 0] = 0.15
         body_pose[stoop, J["left_knee"] - 1, 0] = 0.3
         body_pose[stoop, J["right_knee"] - 1, 0] = 0.3
+    go6 = matrix_to_rot6d(go0).repeat(T, 1).clone()
+    transl = tr0.clone()
+    if init is not None:  # warm start (a refinement pass)
+        body_pose = init.poses[:, 1:22].clone()
+        go6 = matrix_to_rot6d(axis_angle_to_matrix(init.poses[:, 0])).clone()
+        transl = init.transl.clone()
     body_pose.requires_grad_()
-    go6 = matrix_to_rot6d(go0).repeat(T, 1).clone().requires_grad_()
-    transl = tr0.clone().requires_grad_()
+    go6.requires_grad_()
+    transl.requires_grad_()
     opt = torch.optim.Adam([body_pose, go6, transl], lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, iters, eta_min=lr * 0.05)
     hands_rm = axis_angle_to_matrix(tg.hands)  # (T, 30, 3, 3)
@@ -138,7 +145,7 @@ def solve_ik(body: BodyModel, betas: torch.Tensor, tg: IKTargets, iters: int = 2
         wr = A[:, wrist_ids, :3, :3]
         e_pos = ((wp - tg.wrist_pos) ** 2).sum(-1)
         e_rot = ((wr - tg.wrist_rot) ** 2).sum((-1, -2))
-        loss = (tg.wrist_w * (1500 * e_pos + 1.0 * e_rot)).sum()
+        loss = (tg.wrist_w * (1500 * e_pos + rot_weight * e_rot)).sum()
         loss = loss + 30000 * ((jts[:, feet_ids] - feet0) ** 2).sum()
         ank = A[:, [J["left_ankle"], J["right_ankle"]], :3, :3]
         ank0 = X90.expand_as(ank)

@@ -155,10 +155,10 @@ def _program_keys(rng, program: str, P0: np.ndarray, t0: float, ref: dict, hand:
         go(chest + np.array([0, -0.05, 0.1]), _rot(ax, sx * rng.uniform(1.0, 1.6)) @ R0, dur=(0.7, 1.1))
         hold((0.5, 1.0))
         go(chest + np.array([0, -0.05, 0.05]), R0)
-    elif program == "two_hand_carry":
-        go(c0 + np.array([0, 0.05, rng.uniform(0.1, 0.25)]))
-        go(c0 + np.array([rng.uniform(-0.2, 0.2), rng.uniform(0.0, 0.12), rng.uniform(0.1, 0.3)]),
-           _rot([0, 0, 1], rng.uniform(-0.3, 0.3)) @ R0, dur=(0.8, 1.4))
+    elif program == "two_hand_carry":  # lift, carry sideways or up, never into the body
+        go(c0 + np.array([0, 0.0, rng.uniform(0.08, 0.2)]))
+        go(c0 + np.array([rng.uniform(-0.2, 0.2), rng.uniform(-0.08, 0.0), rng.uniform(0.08, 0.25)]),
+           _rot([0, 0, 1], rng.uniform(-0.25, 0.25)) @ R0, dur=(0.8, 1.4))
         hold()
     else:
         raise ValueError(program)
@@ -190,6 +190,7 @@ def make_clips(indices, seed: int, body: BodyModel, objects: dict, geoms: dict,
     stoop = torch.cat([prepared[k][0]["low"] for k in live])
     segment = torch.cat([torch.full((prepared[k][0]["T"],), k) for k in live])
     res = solve_ik(body, betas, tg, stoop=stoop, segment=segment, iters=ik_iters)
+    res = _refine_two_handed(body, betas, tg, res, segment, [prepared[k][0] for k in live])
     start = 0
     for k in live:
         ctx, info = prepared[k]
@@ -198,6 +199,37 @@ def make_clips(indices, seed: int, body: BodyModel, objects: dict, geoms: dict,
         part = type(res)(res.poses[sl], res.transl[sl], res.wrist_err[sl], res.wrist_rot_err[sl])
         out[k] = finish_clip(ctx, part, body, info)
     return out
+
+
+def _refine_two_handed(body, betas, tg, res, segment, ctxs):
+    """Two hands on one object: after the first IK the object follows the primary (right) hand,
+    so the other hand's own IK error would read as sliding. A short warm-started pass aims the
+    secondary wrist at the pose the grasp asks for on that object."""
+    if not any(len(c["hands"]) == 2 for c in ctxs):
+        return res
+    rm = axis_angle_to_matrix(res.poses)
+    with torch.no_grad():
+        out = body(rm, betas, res.transl)
+    wpos, wrot = tg.wrist_pos.clone(), tg.wrist_rot.clone()
+    start = 0
+    for c in ctxs:
+        sl = slice(start, start + c["T"])
+        start += c["T"]
+        if len(c["hands"]) != 2:
+            continue
+        held = torch.as_tensor(c["held"])
+        A = out.transforms[sl, J["right_wrist"]].numpy().copy()
+        A[:, :3, 3] = out.joints[sl, J["right_wrist"]].numpy()
+        gR, gL = c["grasps"]["right"], c["grasps"]["left"]
+        P = A @ np.linalg.inv(_T(gR.R_ow, gR.t_ow))
+        WL = P @ _T(gL.R_ow, gL.t_ow)
+        idx = torch.arange(sl.start, sl.stop)[held]
+        wpos[idx, 0] = torch.as_tensor(WL[held.numpy(), :3, 3], dtype=torch.float32)
+        wrot[idx, 0] = torch.as_tensor(WL[held.numpy(), :3, :3], dtype=torch.float32)
+        wpos[idx, 1] = out.joints[idx, J["right_wrist"]]
+        wrot[idx, 1] = out.transforms[idx, J["right_wrist"], :3, :3]
+    tg2 = IKTargets(wpos, wrot, tg.wrist_w * 3, tg.look, tg.hands)
+    return solve_ik(body, betas, tg2, iters=60, lr=0.005, segment=segment, init=res, rot_weight=60.0)
 
 
 def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: dict) -> tuple[dict | None, dict]:
@@ -220,7 +252,7 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
     extent = np.ptp(g.vertices, 0)
     large = obj.grasp == "large"
     x0 = rng.uniform(-0.22, 0.22) if not large else rng.uniform(-0.05, 0.05)
-    y0 = -rng.uniform(0.38, 0.55) - (0.05 if large else 0.0) - extent[:2].max() * 0.3
+    y0 = -rng.uniform(0.38, 0.55) - (0.12 if large else 0.0) - extent[:2].max() * 0.3
     yaw = rng.uniform(-np.pi, np.pi) if not large else rng.uniform(-0.3, 0.3)
     P0 = _T(_rot([0, 0, 1], yaw), [x0, y0, table_h])
     if large:
@@ -241,7 +273,7 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
         a_obj = P0[:3, :3].T @ (a_world / np.linalg.norm(a_world))
         if large:
             kind = "press"
-            a_obj = P0[:3, :3].T @ np.array([0, -1.0, 0]) * -1
+            a_obj = P0[:3, :3].T @ np.array([0, -1.0, 0])  # straight ahead: palms on the left and right sides
         elif obj.grasp == "flat" or extent[2] < 0.045:
             kind = "top"
         elif obj.grasp == "pinch":
