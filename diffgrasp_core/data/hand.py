@@ -107,9 +107,18 @@ def _profile(c: torch.Tensor) -> torch.Tensor:
     return torch.stack([(1.6 * c).clamp(0, 1), (1.6 * c - 0.3).clamp(0, 1), (1.6 * c - 0.6).clamp(0, 1)], -1)
 
 
+def _dist(sdf: SDFGrid, pts: torch.Tensor, obstacle=None) -> np.ndarray:
+    """Signed distance to the object, or to an obstacle (the other hand) where that is nearer."""
+    d = sdf.query(pts).numpy()
+    if obstacle is not None:
+        d = np.minimum(d, obstacle(pts.reshape(-1, 3).numpy()).reshape(d.shape))
+    return d
+
+
 def close_fingers(hand: HandGeometry, sdf: SDFGrid, R: np.ndarray, t: np.ndarray, active_fingers=FINGERS,
-                  start: np.ndarray | None = None, K: int = 32, rounds: int = 3) -> np.ndarray:
-    """(15,) flexion angles closing the active fingers onto the surface (see module doc)."""
+                  start: np.ndarray | None = None, K: int = 32, rounds: int = 3, obstacle=None) -> np.ndarray:
+    """(15,) flexion angles closing the active fingers onto the surface (see module doc); with an
+    ``obstacle`` (points -> clearance), fingers also stop on it (the other hand in a hand-over)."""
     theta = np.zeros(15) if start is None else start.copy()
     lim = torch.as_tensor([LIMITS[f][k] for f in FINGERS for k in range(3)], dtype=torch.float32)
     active = np.array([f in active_fingers for f in FINGERS for _ in range(3)])
@@ -132,7 +141,7 @@ def close_fingers(hand: HandGeometry, sdf: SDFGrid, R: np.ndarray, t: np.ndarray
         th0 = torch.as_tensor(theta, dtype=torch.float32)
         c = torch.linspace(0, 1, K)
         cand = candidates(th0, active, c)
-        d = sdf.query(_to_obj(hand.local(cand), R, t)).numpy()  # (K, n)
+        d = _dist(sdf, _to_obj(hand.local(cand), R, t), obstacle)  # (K, n)
         hits = {}
         for fi in range(5):
             js = [3 * fi + k for k in range(3)]
@@ -156,7 +165,7 @@ def close_fingers(hand: HandGeometry, sdf: SDFGrid, R: np.ndarray, t: np.ndarray
             for col, fi in enumerate(hits):
                 js = [3 * fi + k for k in range(3)]
                 fine[:, js] = candidates(th0, active, fine_c[:, col])[:, js]
-            dfine = sdf.query(_to_obj(hand.local(fine), R, t)).numpy()
+            dfine = _dist(sdf, _to_obj(hand.local(fine), R, t), obstacle)
             for col, (fi, (k, seg)) in enumerate(hits.items()):
                 js = [3 * fi + k2 for k2 in range(3)]
                 h2 = first_touch(dfine, js)
@@ -168,15 +177,19 @@ def close_fingers(hand: HandGeometry, sdf: SDFGrid, R: np.ndarray, t: np.ndarray
     return theta
 
 
-def grasp_quality(hand: HandGeometry, sdf: SDFGrid, R, t, theta) -> tuple[float, set, np.ndarray]:
-    d = sdf.query(_to_obj(hand.local(torch.as_tensor(theta, dtype=torch.float32)[None]), R, t))[0].numpy()
+def grasp_quality(hand: HandGeometry, sdf: SDFGrid, R, t, theta, obstacle=None) -> tuple[float, set, np.ndarray]:
+    """(deepest penetration into the object or the obstacle, segments touching the object, d)."""
+    pts = _to_obj(hand.local(torch.as_tensor(theta, dtype=torch.float32)[None]), R, t)[0]
+    d = sdf.query(pts).numpy()
     pen = float(max(0.0, -d.min()))
+    if obstacle is not None:
+        pen = max(pen, float(max(0.0, -obstacle(pts.numpy()).min())))
     touching = {int(s) for s in np.unique(hand.segment[d < 0.002])}
     return pen, touching, d
 
 
 def place_along_normal(hand: HandGeometry, sdf: SDFGrid, R: np.ndarray, target: np.ndarray, n: np.ndarray,
-                       clearance: float = 0.001, theta: np.ndarray | None = None) -> np.ndarray:
+                       clearance: float = 0.001, theta: np.ndarray | None = None, obstacle=None) -> np.ndarray:
     """Wrist translation that puts the palm centre on the line ``target - s n`` with the hand
     (at ``theta``) clearing the surface by ``clearance`` at the closest point."""
     local = hand.local(torch.as_tensor(np.zeros(15) if theta is None else theta, dtype=torch.float32)[None])[0]
@@ -185,7 +198,7 @@ def place_along_normal(hand: HandGeometry, sdf: SDFGrid, R: np.ndarray, target: 
     pc = R @ hand.palm_centre
     s = torch.linspace(0.3, -0.1, 161)  # from 30 cm back to 10 cm through
     ts = torch.as_tensor(target - pc, dtype=torch.float32)[None] - s[:, None] * torch.as_tensor(n, dtype=torch.float32)
-    d = sdf.query(rot_local[None] + ts[:, None]).min(1).values.numpy()
+    d = _dist(sdf, rot_local[None] + ts[:, None], obstacle).min(1)
     ok = np.nonzero(d < clearance)[0]
     k = ok[0] if len(ok) else len(s) - 1
     # refine between the last clear and the first touching offset
@@ -194,7 +207,7 @@ def place_along_normal(hand: HandGeometry, sdf: SDFGrid, R: np.ndarray, target: 
         for _ in range(12):
             mid = 0.5 * (lo + hi)
             tm = torch.as_tensor(target - pc - mid * n, dtype=torch.float32)
-            dm = float(sdf.query(rot_local + tm).min())
+            dm = float(_dist(sdf, rot_local + tm, obstacle).min())
             lo, hi = (mid, hi) if dm > clearance else (lo, mid)
         return target - pc - lo * n
     return (ts[k]).numpy()
@@ -210,7 +223,7 @@ def frame_from(f: np.ndarray, n: np.ndarray, side: str) -> np.ndarray:
 
 
 def synthesize_grasp(hand: HandGeometry, sdf: SDFGrid, extent: np.ndarray, kind: str, approach: np.ndarray,
-                     rng: np.random.Generator, tries: int = 6) -> Grasp | None:
+                     rng: np.random.Generator, tries: int = 6, obstacle=None, height: tuple = (0.4, 0.65)) -> Grasp | None:
     """A grasp of ``kind`` ('power', 'top', 'pinch', 'press') for an object standing on z = 0
     with bounding-box ``extent`` (its frame centred in x, y), approached along the horizontal
     unit vector ``approach`` (from the body toward the object, object frame)."""
@@ -224,7 +237,7 @@ def synthesize_grasp(hand: HandGeometry, sdf: SDFGrid, extent: np.ndarray, kind:
             n = np.cross(up, f) if hand.side == "right" else np.cross(f, up)
             R = frame_from(f, n, hand.side)
             R = _rot(n, rng.uniform(-0.25, 0.45) * (1 if hand.side == "right" else -1)) @ R  # fingers tilt down
-            h = np.clip(rng.uniform(0.4, 0.65) * extent[2], min(0.05, extent[2] * 0.5), max(extent[2] - 0.02, 0.01))
+            h = np.clip(rng.uniform(*height) * extent[2], min(0.05, extent[2] * 0.5), max(extent[2] - 0.02, 0.01))
             n = R @ rest_frame(hand.side)[:, 1]
             fdir = R @ rest_frame(hand.side)[:, 0]
             target = np.array([0, 0, h]) - 0.015 * fdir
@@ -249,14 +262,15 @@ def synthesize_grasp(hand: HandGeometry, sdf: SDFGrid, extent: np.ndarray, kind:
             raise ValueError(f"unknown grasp kind {kind!r}")
         pre = np.array([0.15, 0.15, 0.1] * 4 + [-0.2, 0.1, 0.1])  # thumb open
         # two palms on one object: a few mm of clearance absorb the second hand's IK error
-        t = place_along_normal(hand, sdf, R, target, n, theta=pre, clearance=0.004 if kind == "press" else 0.001)
+        t = place_along_normal(hand, sdf, R, target, n, theta=pre, clearance=0.004 if kind == "press" else 0.001,
+                               obstacle=obstacle)
         relaxed_start = pre.copy()
         if kind == "pinch":
             for fi, fname in enumerate(FINGERS):
                 if fname in ("ring", "pinky"):
                     relaxed_start[3 * fi:3 * fi + 3] = RELAXED
-        theta = close_fingers(hand, sdf, R, t, active_fingers=active, start=relaxed_start)
-        pen, touching, _ = grasp_quality(hand, sdf, R, t, theta)
+        theta = close_fingers(hand, sdf, R, t, active_fingers=active, start=relaxed_start, obstacle=obstacle)
+        pen, touching, _ = grasp_quality(hand, sdf, R, t, theta, obstacle)
         thumb = any(s in touching for s in (13, 14, 15))
         fingers_touching = len({(s - 1) // 3 for s in touching if 1 <= s <= 12})
         ok = pen <= 0.002 and (kind == "press" or (thumb and fingers_touching >= (1 if kind == "pinch" else 2)))

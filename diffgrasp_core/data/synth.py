@@ -33,6 +33,7 @@ FPS = 15.0
 N_SUBJECTS = 10
 TEST_SUBJECTS = ("s9", "s10")
 PROGRAMS = ("lift_place", "carry", "to_mouth", "inspect", "shake", "pour")
+HANDOVER_SHARE = 0.15
 J = fmt.JOINT_INDEX
 
 
@@ -170,6 +171,71 @@ def _program_keys(rng, program: str, P0: np.ndarray, t0: float, ref: dict, hand:
     return keys, t, shake
 
 
+def _handover_keys(rng, P0: np.ndarray, t0: float, ref: dict, first: str, off: np.ndarray):
+    """Pick up with the first hand, bring it in front of the chest, hold it there while the other
+    hand takes it, and let the other hand put it down on its own side of the table.
+    Returns (keys, time the second hand grasps, end time, the hand-over pose)."""
+    R0, c0 = P0[:3, :3], P0[:3, 3]
+    keys = [(t0, P0)]
+    t = t0 + rng.uniform(0.15, 0.3)
+    keys.append((t, P0))
+    hp = np.array([ref["chest"][0], ref["chest"][1] - rng.uniform(0.33, 0.42), ref["chest"][2] - rng.uniform(0.05, 0.2)]) + off
+    H = _T(_rot([0, 0, 1], rng.uniform(-0.3, 0.3)) @ R0, hp)
+    t += rng.uniform(0.8, 1.2)
+    keys.append((t, H))
+    t_b = t + rng.uniform(0.35, 0.55)
+    t = t_b + rng.uniform(0.6, 0.8)  # both hold, then the first lets go
+    keys.append((t, H))
+    place = np.array([-c0[0] + rng.uniform(-0.05, 0.05), c0[1] + rng.uniform(-0.05, 0.05), c0[2]])
+    Rp = _rot([0, 0, 1], rng.uniform(-0.3, 0.3)) @ H[:3, :3]
+    t += rng.uniform(0.7, 1.1)
+    keys.append((t, _T(Rp, place + np.array([0, 0, 0.06]))))
+    t += rng.uniform(0.4, 0.6)
+    keys.append((t, _T(Rp, place)))
+    return keys, t_b, t, H
+
+
+def _second_grasp(body, betas, second, prim, first, H, ref, sdf, extent, grasp_class, rng):
+    """The receiving hand's grasp in a hand-over: from the side the first palm leaves free (or
+    over the top), its fingers stopping on the first hand as on the object (no overlap)."""
+    from scipy.spatial import cKDTree
+
+    hand_a = HandGeometry(body, betas, first)
+    va = hand_a.local_aa(torch.as_tensor(prim.fingers, dtype=torch.float32)[None])[0].numpy() @ prim.R_ow.T + prim.t_ow
+    tree = cKDTree(va)
+    obstacle = lambda p: tree.query(p)[0] - 0.004  # noqa: E731  (clearance to the first hand's skin)
+    hand_b = HandGeometry(body, betas, second)
+    n_a = prim.R_ow @ np.array([0, -1.0, 0])  # the first palm's normal, object frame
+    a_obj = np.array([-n_a[0], -n_a[1], 0.0])
+    if np.linalg.norm(a_obj) < 0.3:  # the first hand is on top: come from the second shoulder
+        sh = ref["shoulder"][second]
+        a_obj = H[:3, :3].T @ np.array([H[0, 3] - sh[0], H[1, 3] - sh[1], 0.0])
+    a_obj /= np.linalg.norm(a_obj)
+    kind = "top" if (grasp_class == "flat" or extent[2] < 0.045) else ("pinch" if grasp_class == "pinch" else "power")
+    for kk in (kind, "top"):
+        g = synthesize_grasp(hand_b, sdf, extent, kk, a_obj, rng, tries=4, obstacle=obstacle, height=(0.6, 0.85))
+        if g is not None:
+            return g
+    return None
+
+
+def _object_from_wrists(out, sl, ctx):
+    """(T, 4, 4) object poses implied by the reached wrists: the first hand while it holds, then
+    the other (hand-over); the programmed pose where nobody holds."""
+    P = ctx["P"].copy()
+    order = [ctx["first"]] + [h for h in ctx["grasps"] if h != ctx["first"]]
+    taken = np.zeros(ctx["T"], bool)
+    for h in order:
+        jid = J["left_wrist"] if h == "left" else J["right_wrist"]
+        W = out.transforms[sl, jid].numpy().copy()
+        W[:, :3, 3] = out.joints[sl, jid].numpy()
+        m = ctx["held_h"][h] & ~taken
+        gr = ctx["grasps"][h]
+        P[m] = W[m] @ np.linalg.inv(_T(gr.R_ow, gr.t_ow))
+        taken |= m
+    return P
+
+
 def make_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: dict) -> tuple[Clip | None, dict]:
     """One clip (or None with the reason in the info dict)."""
     return make_clips([index], seed, body, objects, geoms)[0]
@@ -202,10 +268,10 @@ def make_clips(indices, seed: int, body: BodyModel, objects: dict, geoms: dict,
 
 
 def _refine_two_handed(body, betas, tg, res, segment, ctxs):
-    """Two hands on one object: after the first IK the object follows the primary (right) hand,
-    so the other hand's own IK error would read as sliding. A short warm-started pass aims the
-    secondary wrist at the pose the grasp asks for on that object."""
-    if not any(len(c["hands"]) == 2 for c in ctxs):
+    """Two hands on one object (large objects; the hand-over): after the first IK the object
+    follows one hand, so the other hand's own IK error would read as sliding. A short
+    warm-started pass aims the second wrist at the pose its grasp asks for on that object."""
+    if not any(len(c["grasps"]) == 2 for c in ctxs):
         return res
     rm = axis_angle_to_matrix(res.poses)
     with torch.no_grad():
@@ -215,19 +281,20 @@ def _refine_two_handed(body, betas, tg, res, segment, ctxs):
     for c in ctxs:
         sl = slice(start, start + c["T"])
         start += c["T"]
-        if len(c["hands"]) != 2:
+        if len(c["grasps"]) != 2:
             continue
-        held = torch.as_tensor(c["held"])
-        A = out.transforms[sl, J["right_wrist"]].numpy().copy()
-        A[:, :3, 3] = out.joints[sl, J["right_wrist"]].numpy()
-        gR, gL = c["grasps"]["right"], c["grasps"]["left"]
-        P = A @ np.linalg.inv(_T(gR.R_ow, gR.t_ow))
-        WL = P @ _T(gL.R_ow, gL.t_ow)
-        idx = torch.arange(sl.start, sl.stop)[held]
-        wpos[idx, 0] = torch.as_tensor(WL[held.numpy(), :3, 3], dtype=torch.float32)
-        wrot[idx, 0] = torch.as_tensor(WL[held.numpy(), :3, :3], dtype=torch.float32)
-        wpos[idx, 1] = out.joints[idx, J["right_wrist"]]
-        wrot[idx, 1] = out.transforms[idx, J["right_wrist"], :3, :3]
+        P = _object_from_wrists(out, sl, c)
+        both = c["held_h"]["left"] & c["held_h"]["right"]
+        second = [h for h in c["grasps"] if h != c["first"]][0]
+        si, fi = (0, 1) if second == "left" else (1, 0)
+        gs = c["grasps"][second]
+        W2 = P @ _T(gs.R_ow, gs.t_ow)
+        idx = torch.arange(sl.start, sl.stop)[torch.as_tensor(both)]
+        wpos[idx, si] = torch.as_tensor(W2[both, :3, 3], dtype=torch.float32)
+        wrot[idx, si] = torch.as_tensor(W2[both, :3, :3], dtype=torch.float32)
+        fj = J["left_wrist"] if fi == 0 else J["right_wrist"]
+        wpos[idx, fi] = out.joints[idx, fj]
+        wrot[idx, fi] = out.transforms[idx, fj, :3, :3]
     tg2 = IKTargets(wpos, wrot, tg.wrist_w * 3, tg.look, tg.hands)
     return solve_ik(body, betas, tg2, iters=60, lr=0.005, segment=segment, init=res, rot_weight=60.0)
 
@@ -261,12 +328,15 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
     else:
         hands = ("right",) if x0 < -0.06 else ("left",) if x0 > 0.06 else (("right",) if rng.random() < 0.6 else ("left",))
         program = PROGRAMS[rng.integers(len(PROGRAMS))]
+        if rng.random() < HANDOVER_SHARE:
+            program = "handover"  # picked up by one hand, passed to the other, put down by it
+            hands = (hands[0], "left" if hands[0] == "right" else "right")
     info.update(object=oid, subject=f"s{sub + 1}", hands=list(hands), program=program, table_h=table_h)
 
     # grasps in the object frame
     sdf = g.sdf_grid(64)
     grasps = {}
-    for h in hands:
+    for h in (hands[:1] if program == "handover" else hands):
         hand = HandGeometry(body, betas, h)
         sh = ref["shoulder"][h]
         a_world = np.array([P0[0, 3] - sh[0], P0[1, 3] - sh[1], 0.0])
@@ -285,22 +355,36 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
             info["reject"] = "grasp"
             return None, info
         grasps[h] = gr
-    if large:
-        # both palms on the sides: the right hand on the body's right side (-x)
-        pass
-    info["grasp"] = {h: {"kind": gr.kind, "contacts": gr.contacts, "pen_mm": gr.penetration * 1000} for h, gr in grasps.items()}
 
-    # timeline
+    # timeline: per hand (t_pre, t_grasp, t_release, retreat)
     idle0 = rng.uniform(0.2, 0.6)
     reach = rng.uniform(0.7, 1.2)
     t_grasp = idle0 + reach
-    prim = grasps[hands[-1]]
+    first = hands[0] if program == "handover" else hands[-1]  # the hand the object follows first
+    prim = grasps[first]
     off = P0[:3, 3] - (P0 @ _T(prim.R_ow, prim.t_ow))[:3, 3]
     off[2] = 0.0 if large else off[2]
-    keys, t_place, shake = _program_keys(rng, program, P0, t_grasp, ref, hands[-1], off)
-    t_release = t_place + rng.uniform(0.1, 0.25)
-    retreat = rng.uniform(0.7, 1.1)
-    t_end = t_release + retreat + rng.uniform(0.2, 0.5)
+    timing = {}
+    shake = None
+    if program == "handover":
+        keys, t_b, t_place, H = _handover_keys(rng, P0, t_grasp, ref, first, off)
+        second = hands[1]
+        gb = _second_grasp(body, betas, second, prim, first, H, ref, sdf, extent, obj.grasp, rng)
+        if gb is None:
+            info["reject"] = "handover grasp"
+            return None, info
+        grasps[second] = gb
+        t_release = t_place + rng.uniform(0.1, 0.25)
+        timing[first] = (t_grasp - 0.3, t_grasp, t_b + rng.uniform(0.3, 0.5), rng.uniform(0.7, 1.0))
+        timing[second] = (t_b - 0.3, t_b, t_release, rng.uniform(0.7, 1.1))
+    else:
+        keys, t_place, shake = _program_keys(rng, program, P0, t_grasp, ref, first, off)
+        t_release = t_place + rng.uniform(0.1, 0.25)
+        retreat = rng.uniform(0.7, 1.1)
+        for h in hands:
+            timing[h] = (t_grasp - 0.3, t_grasp, t_release, retreat)
+    info["grasp"] = {h: {"kind": gr.kind, "contacts": gr.contacts, "pen_mm": gr.penetration * 1000} for h, gr in grasps.items()}
+    t_end = max(tr + rt for _, _, tr, rt in timing.values()) + rng.uniform(0.2, 0.5)
     if t_end > 12.0:
         info["reject"] = "too long"
         return None, info
@@ -312,7 +396,8 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
         m = (times > ts) & (times < te)
         env = np.sin(np.pi * (times[m] - ts) / (te - ts)) ** 2
         P[m, :3, 3] += (amp * env * np.sin(2 * np.pi * freq * (times[m] - ts)))[:, None] * d
-    held = (times >= t_grasp) & (times <= t_release)
+    held_h = {h: (times >= tg_) & (times <= tr) for h, (_, tg_, tr, _) in timing.items()}
+    held = np.any(np.stack(list(held_h.values())), 0)
 
     # wrist targets
     wpos = torch.zeros(T, 2, 3)
@@ -327,28 +412,29 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
         if side not in grasps:
             continue
         gr = grasps[side]
+        t_pre, t_grasp_h, t_release_h, retreat = timing[side]
+        hh = held_h[side]
         G = _T(gr.R_ow, gr.t_ow)
         W_hold = P @ G  # (T, 4, 4) wrist in the world while held
-        rest = wrist0[0, hi].numpy()
         n_obj = gr.R_ow @ np.array([0, -1.0, 0])
-        pre = P[0] @ _T(np.eye(3), -0.08 * n_obj + np.array([0, 0, 0.03])) @ G
-        t_pre = t_grasp - 0.3
-        rest_w = np.array(rest)
-        k_app = [(idle0, rest_w), (t_pre, pre), (t_grasp, W_hold[held][0])]
-        k_ret = [(t_release, W_hold[held][-1]),
-                 (t_release + 0.3, P[-1] @ _T(np.eye(3), -0.08 * n_obj + np.array([0, 0, 0.03])) @ G),
-                 (t_release + retreat, rest_w)]
+        back = _T(np.eye(3), -0.08 * n_obj + np.array([0, 0, 0.03]))  # pre-grasp: 8 cm back, 3 cm up
+        f_on, f_off = int(np.argmax(hh)), int(len(hh) - 1 - np.argmax(hh[::-1]))
+        rest_w = wrist0[0, hi].numpy()
+        idle_h = idle0 if side == first else max(idle0, t_pre - 1.0)
+        k_app = [(idle_h, rest_w), (t_pre, P[f_on] @ back @ G), (t_grasp_h, W_hold[f_on])]
+        k_ret = [(t_release_h, W_hold[f_off]), (t_release_h + 0.3, P[f_off] @ back @ G), (t_release_h + retreat, rest_w)]
         Wt = np.zeros((T, 4, 4))
-        app = times < t_grasp
-        ret = times > t_release
+        app = times < t_grasp_h
+        ret = times > t_release_h
         Wt[app] = interpolate_keys(k_app, times[app])
-        Wt[held] = W_hold[held]
+        Wt[hh] = W_hold[hh]
         Wt[ret] = interpolate_keys(k_ret, times[ret])
+        t_grasp, t_release = t_grasp_h, t_release_h
         wpos[:, hi] = torch.as_tensor(Wt[:, :3, 3], dtype=torch.float32)
         wrot[:, hi] = torch.as_tensor(Wt[:, :3, :3], dtype=torch.float32)
         wgt = np.ones(T)
-        wgt[held] = 4.0  # held: the object will follow the reached wrist, so keep it on target
-        wgt[times < idle0] = 0
+        wgt[hh] = 4.0  # held: the object will follow the reached wrist, so keep it on target
+        wgt[times < idle_h] = 0
         wgt[times > t_release + retreat] = 0
         ww[:, hi] = torch.as_tensor(wgt, dtype=torch.float32)
         # fingers: open while reaching, close over 0.2 s at the grasp, open at release, relax after
@@ -357,7 +443,7 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
         th = np.zeros((T, 15))
         for f, tt in enumerate(times):
             if tt < t_pre:
-                w = _minjerk((tt - idle0) / max(t_pre - idle0, 1e-6))
+                w = _minjerk((tt - idle_h) / max(t_pre - idle_h, 1e-6))
                 th[f] = relaxed * (1 - w) + open_ * w
             elif tt < t_grasp - 0.2:
                 th[f] = open_
@@ -372,7 +458,8 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
     look = torch.as_tensor(P[:, :3, 3] + P[:, :3, :3] @ g.centroid, dtype=torch.float32)
     tg = IKTargets(wpos, wrot, ww, look, torch.as_tensor(hands_aa, dtype=torch.float32))
     low = torch.as_tensor(wpos[:, :, 2].min(1).values < 0.8 * height / 1.7)
-    ctx = dict(T=T, tg=tg, low=low, bt=bt, held=held, grasps=grasps, hands=hands, P=P, sdf=sdf, sub=sub,
+    ctx = dict(T=T, tg=tg, low=low, bt=bt, held=held, held_h=held_h, first=first, grasps=grasps, hands=hands, P=P,
+               sdf=sdf, sub=sub,
                betas=betas, oid=oid, program=program, table_h=table_h, rng=rng, ww=ww, seed=seed, index=index)
     return ctx, info
 
@@ -398,20 +485,12 @@ def finish_clip(ctx: dict, res, body: BodyModel, info: dict) -> tuple[Clip | Non
     rm = axis_angle_to_matrix(res.poses)
     with torch.no_grad():
         out = body(rm, bt.expand(T, -1), res.transl, vertices="all")
-    A = out.transforms.numpy()
-    prim = hands[-1]
-    pi = 0 if prim == "left" else 1
-    Ginv = np.linalg.inv(_T(grasps[prim].R_ow, grasps[prim].t_ow))
-    wid = J["left_wrist"] if prim == "left" else J["right_wrist"]
-    Wr = A[:, wid].copy()
-    Wr[:, :3, 3] = out.joints[:, wid].numpy()  # the reached wrist joint (transforms hold R, t of x -> Rx + t)
-    P_final = P.copy()
-    P_final[held] = Wr[held] @ Ginv
+    P_final = _object_from_wrists(out, slice(0, T), ctx)
     obj_rot, obj_tr = P_final[:, :3, :3], P_final[:, :3, 3]
 
     # quality gate on the grid SDF (fast) of the object
     V = out.vertices.numpy()
-    clip_info = gate(body, V, out.joints.numpy(), obj_rot, obj_tr, sdf, held, grasps)
+    clip_info = gate(body, V, out.joints.numpy(), obj_rot, obj_tr, sdf, ctx["held_h"], grasps)
     contact = clip_info.pop("contact_labels")
     info.update(clip_info)
     if clip_info.get("reject"):
@@ -435,7 +514,7 @@ def finish_clip(ctx: dict, res, body: BodyModel, info: dict) -> tuple[Clip | Non
     return clip, info
 
 
-def gate(body: BodyModel, V, joints, obj_rot, obj_tr, sdf, held, grasps) -> dict:
+def gate(body: BodyModel, V, joints, obj_rot, obj_tr, sdf, held_h, grasps) -> dict:
     """Plausibility checks on the grid SDF; thresholds from the data issue's targets."""
     T = V.shape[0]
     res: dict = {}
@@ -451,7 +530,7 @@ def gate(body: BodyModel, V, joints, obj_rot, obj_tr, sdf, held, grasps) -> dict
         contact[:, hi] = d.min(1) < 0.01
         pen.append(np.maximum(-d.min(1), 0)[d.min(1) < 0.02])
         if side in grasps:
-            both = held[1:] & held[:-1]
+            both = held_h[side][1:] & held_h[side][:-1]
             touch = (d[1:] < 0.005) & (d[:-1] < 0.005) & both[:, None]
             if touch.any():
                 slide.append((np.linalg.norm(lv[1:] - lv[:-1], axis=-1)[touch]))
