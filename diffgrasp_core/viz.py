@@ -8,32 +8,8 @@ import numpy as np
 
 def _shade(ax, verts: np.ndarray, faces: np.ndarray, view: np.ndarray, up: np.ndarray,
            color=(0.75, 0.62, 0.52)):
-    """Draw a mesh orthographically, looking along -view (canonical y-up coordinates), with
-    painter's ordering and Lambert shading."""
-    from matplotlib.collections import PolyCollection
-
-    view = view / np.linalg.norm(view)
-    right = np.cross(up, view)
-    right /= np.linalg.norm(right)
-    up2 = np.cross(view, right)
-    tri = verts[faces]  # (F, 3, 3)
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
-    facing = n @ view > 0
-    tri, n = tri[facing], n[facing]
-    depth = tri.mean(1) @ view
-    order = np.argsort(depth)
-    tri, n = tri[order], n[order]
-    light = view + 0.6 * up2 + 0.4 * right
-    light /= np.linalg.norm(light)
-    lum = 0.25 + 0.75 * np.clip(n @ light, 0, 1)
-    cols = np.clip(np.asarray(color)[None] * lum[:, None], 0, 1)
-    xy = np.stack([tri @ right, tri @ up2], -1)
-    ax.add_collection(PolyCollection(xy, facecolors=cols, edgecolors="none", antialiased=False))
-    ax.set_xlim(xy[..., 0].min() - 0.02, xy[..., 0].max() + 0.02)
-    ax.set_ylim(xy[..., 1].min() - 0.02, xy[..., 1].max() + 0.02)
-    ax.set_aspect("equal")
-    ax.axis("off")
+    """Draw a mesh in one colour (see ``_shade_colored``)."""
+    _shade_colored(ax, verts, faces, np.tile(np.asarray(color, float), (len(faces), 1)), view, up, pad=0.02)
 
 
 def render_body_sheet(model, out_path: str | Path, betas=None) -> Path:
@@ -158,7 +134,9 @@ def render_clip_sheet(model, clips_and_meshes, out_path: str | Path, frames_per_
     return out
 
 
-def _shade_colored(ax, verts, faces, colors, view, up):
+def _shade_colored(ax, verts, faces, colors, view, up, pad: float = 0.05):
+    """Draw a mesh orthographically, looking along -view (``up`` up), with painter's ordering and
+    Lambert shading; ``colors`` (F, 3) per face."""
     from matplotlib.collections import PolyCollection
 
     view = view / np.linalg.norm(view)
@@ -177,8 +155,8 @@ def _shade_colored(ax, verts, faces, colors, view, up):
     lum = 0.25 + 0.75 * np.clip(n @ light, 0, 1)
     xy = np.stack([tri @ right, tri @ up2], -1)
     ax.add_collection(PolyCollection(xy, facecolors=np.clip(col * lum[:, None], 0, 1), edgecolors="none", antialiased=False))
-    ax.set_xlim(xy[..., 0].min() - 0.05, xy[..., 0].max() + 0.05)
-    ax.set_ylim(xy[..., 1].min() - 0.05, xy[..., 1].max() + 0.05)
+    ax.set_xlim(xy[..., 0].min() - pad, xy[..., 0].max() + pad)
+    ax.set_ylim(xy[..., 1].min() - pad, xy[..., 1].max() + pad)
     ax.set_aspect("equal")
     ax.axis("off")
 
