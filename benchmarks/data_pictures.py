@@ -66,7 +66,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("data")
     ap.add_argument("--out", default="docs")
-    ap.add_argument("--rows", type=int, default=6)
+    ap.add_argument("--rows", type=int, default=8)
     a = ap.parse_args()
     root = Path(a.data)
     reg = json.loads((root / "objects.json").read_text())["objects"]

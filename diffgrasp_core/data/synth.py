@@ -328,7 +328,7 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
     else:
         hands = ("right",) if x0 < -0.06 else ("left",) if x0 > 0.06 else (("right",) if rng.random() < 0.6 else ("left",))
         program = PROGRAMS[rng.integers(len(PROGRAMS))]
-        if rng.random() < HANDOVER_SHARE:
+        if extent.max() >= 0.15 and rng.random() < HANDOVER_SHARE:  # two hands fit on long objects only
             program = "handover"  # picked up by one hand, passed to the other, put down by it
             hands = (hands[0], "left" if hands[0] == "right" else "right")
     info.update(object=oid, subject=f"s{sub + 1}", hands=list(hands), program=program, table_h=table_h)
