@@ -20,6 +20,7 @@ __all__ = [
     "rot6d_to_matrix",
     "axis_angle_to_rot6d",
     "rot6d_to_axis_angle",
+    "rotation_about",
 ]
 
 
@@ -130,3 +131,12 @@ def axis_angle_to_rot6d(aa: torch.Tensor) -> torch.Tensor:
 
 def rot6d_to_axis_angle(d6: torch.Tensor) -> torch.Tensor:
     return matrix_to_axis_angle(rot6d_to_matrix(d6))
+
+
+def rotation_about(axis, angle: float):
+    """numpy (3, 3) rotation by ``angle`` radians about ``axis`` (any length), for scene set-up."""
+    import numpy as np
+
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K

@@ -10,9 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path

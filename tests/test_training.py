@@ -1,6 +1,5 @@
 """Fixture data -> windows -> training (loss goes down) -> checkpoint -> resume -> DDP."""
 import json
-import math
 import os
 import subprocess
 import sys
@@ -13,7 +12,6 @@ from diffgrasp_core.checkpoint import CheckpointError, load_model, save_model
 from diffgrasp_core.data.clips import Clip, DataError, read_dataset, resample_clip
 from diffgrasp_core.data.dataset import WindowDataset
 from diffgrasp_core.data.fixture import write_fixture_dataset
-from diffgrasp_core.losses import LossConfig
 from diffgrasp_core.representation import MOTION_DIM, split_object_condition, unpack_motion
 from diffgrasp_core.train import TrainConfig, train
 

@@ -88,10 +88,6 @@ def _frame(a: np.ndarray, n: np.ndarray) -> np.ndarray:
     return np.stack([a, n, np.cross(a, n)], 1)
 
 
-def _axis_rot(axis, angle):
-    axis = np.asarray(axis, float) / np.linalg.norm(axis)
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
 
 
 TO_Y_UP = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])  # anny (z-up, -y front) -> y-up, +z front

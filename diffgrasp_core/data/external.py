@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from ..rotations import axis_angle_to_matrix
 from .clips import Clip, DataError, resample_clip, write_objects_json
 
 PAPER_HELD_OUT = ("apple", "toothbrush", "train", "cubelarge", "phone")

@@ -4,7 +4,6 @@ rigidly to the wrist, so there is contact without sliding."""
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -13,16 +12,13 @@ import trimesh
 
 from ..body import smplx_format as fmt
 from ..body.model import BodyModel, load_body_model
-from ..rotations import axis_angle_to_matrix
+from ..rotations import axis_angle_to_matrix, matrix_to_axis_angle, rotation_about
 from .clips import Clip, write_objects_json
 
 J = fmt.JOINT_INDEX
 X90 = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # body y-up -> world z-up (rotation about x by +90)
 
 
-def _rz(a):
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
 
 
 def make_fixture_clip(body: BodyModel, mesh: trimesh.Trimesh, clip_id: str, object_id: str, subject: str,
@@ -35,8 +31,7 @@ def make_fixture_clip(body: BodyModel, mesh: trimesh.Trimesh, clip_id: str, obje
     poses[:, J["right_elbow"], 1] = 0.5
     poses[:, J["left_shoulder"], 2] = -1.2  # left arm down
     heading = rng.uniform(-np.pi, np.pi)
-    go = _rz(heading) @ X90
-    from ..rotations import matrix_to_axis_angle
+    go = rotation_about([0, 0, 1], heading) @ X90
     poses[:, 0] = matrix_to_axis_angle(torch.as_tensor(go, dtype=torch.float32)).numpy()
     rm = axis_angle_to_matrix(torch.as_tensor(poses))
     b = torch.as_tensor(betas, dtype=torch.float32)[None]

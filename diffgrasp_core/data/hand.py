@@ -17,6 +17,7 @@ from ..body import smplx_format as fmt
 from ..body.model import BodyModel
 from ..body.poses import finger_flexion_axis
 from ..geometry import SDFGrid
+from ..rotations import rotation_about as _rot
 
 FINGERS = ("index", "middle", "pinky", "ring", "thumb")  # SMPL-X order within a hand
 LIMITS = {"index": (1.45, 1.75, 1.2), "middle": (1.45, 1.75, 1.2), "ring": (1.45, 1.75, 1.2),
@@ -231,7 +232,7 @@ def synthesize_grasp(hand: HandGeometry, sdf: SDFGrid, extent: np.ndarray, kind:
     best = None
     for _ in range(tries):
         a = approach / np.linalg.norm(approach)
-        a = _rotz(rng.uniform(-0.35, 0.35)) @ a
+        a = _rot([0, 0, 1], rng.uniform(-0.35, 0.35)) @ a
         if kind in ("power",):
             f = a.copy()
             n = np.cross(up, f) if hand.side == "right" else np.cross(f, up)
@@ -283,12 +284,3 @@ def synthesize_grasp(hand: HandGeometry, sdf: SDFGrid, extent: np.ndarray, kind:
     return best[1] if best and best[0][0] else None
 
 
-def _rotz(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
-
-
-def _rot(axis, angle):
-    axis = np.asarray(axis, float) / np.linalg.norm(axis)
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K

@@ -9,10 +9,8 @@ hinge limits (elbows and knees bend one way), the head looking at a target, temp
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 
 from ..body import smplx_format as fmt

@@ -10,7 +10,6 @@ gate on plausibility metrics. Clips are deterministic per (seed, index), written
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
 from dataclasses import dataclass
@@ -23,6 +22,7 @@ from ..body import smplx_format as fmt
 from ..body.model import BodyModel, load_body_model
 from ..geometry import object_from_arrays
 from ..rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from ..rotations import rotation_about as _rot
 from .clips import Clip, write_objects_json
 from .hand import RELAXED, FINGERS, HandGeometry, joint_axes, synthesize_grasp
 from .ik import IKTargets, initial_stance, solve_ik
@@ -49,10 +49,6 @@ def _T(R, t):
     return M
 
 
-def _rot(axis, angle):
-    axis = np.asarray(axis, float) / np.linalg.norm(axis)
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
 
 
 def _minjerk(u):
@@ -131,7 +127,7 @@ def _program_keys(rng, program: str, P0: np.ndarray, t0: float, ref: dict, hand:
     elif program == "to_mouth":
         mouth = ref["mouth"] + np.array([sx * 0.02, -rng.uniform(0.12, 0.18), -0.06])
         go(chest)
-        go(mouth, _rot([1, 0, 0] if True else [0, 1, 0], rng.uniform(0.3, 0.8)) @ R0)
+        go(mouth, _rot([1, 0, 0], rng.uniform(0.3, 0.8)) @ R0)  # tilted toward the face
         hold((0.4, 1.0))
         go(chest)
     elif program == "inspect":
