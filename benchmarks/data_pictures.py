@@ -22,7 +22,7 @@ def grasp_gallery(out: Path, objects=("ycb_006_mustard_bottle", "ycb_013_apple",
     import torch
 
     from diffgrasp_core.data.hand import HandGeometry, synthesize_grasp
-    from diffgrasp_core.data.objects import catalogue, catalogue_mesh
+    from diffgrasp_core.data.objects import catalogue, catalogue_mesh, grasp_mesh
     from diffgrasp_core.geometry import object_from_arrays
     from diffgrasp_core.viz import _shade_colored
 
@@ -39,9 +39,11 @@ def grasp_gallery(out: Path, objects=("ycb_006_mustard_bottle", "ycb_013_apple",
     for i, oid in enumerate(objects):
         m = catalogue_mesh(oid)
         g = object_from_arrays(m.vertices, m.faces, oid)
+        gm = grasp_mesh(oid)  # cavities plugged, as the generator grasps them
         ext = np.ptp(m.vertices, 0)
         kind = "top" if cat[oid].grasp == "flat" or ext[2] < 0.045 else "power"
-        gr = synthesize_grasp(hand, g.sdf_grid(64), ext, kind, np.array([0.0, 1.0, 0.0]), rng)
+        gr = synthesize_grasp(hand, object_from_arrays(gm.vertices, gm.faces, oid).sdf_grid(64), ext, kind,
+                              np.array([0.0, 1.0, 0.0]), rng)
         if gr is None:  # shown as such: the generator rejects these scenes too
             for r in range(2):
                 axes[r, i].axis("off")

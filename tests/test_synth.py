@@ -70,3 +70,18 @@ def test_synth_command_resumable_deterministic_and_loadable(tmp_path):
     ds = WindowDataset(out, name, cache_dir=tmp_path / "cache")
     it = ds[0]
     assert it["motion"].shape == (30, 339) and torch.isfinite(it["motion"]).all()
+
+
+def test_open_containers_are_grasped_on_their_plugged_hull(body):
+    from diffgrasp_core.data.objects import HOLLOW, grasp_mesh
+
+    assert "ycb_025_mug" in HOLLOW
+    m, h = catalogue_mesh("ycb_025_mug"), grasp_mesh("ycb_025_mug")
+    assert h.is_watertight and len(h.faces) < len(m.faces)
+    hull = object_from_arrays(h.vertices, h.faces, "mug_hull")
+    hand = HandGeometry(body, np.zeros(10), "right")
+    gr = synthesize_grasp(hand, hull.sdf_grid(64), np.ptp(m.vertices, 0), "power", np.array([0.0, 1.0, 0.0]),
+                          np.random.default_rng(0))
+    assert gr is not None
+    v = hand.local_aa(torch.as_tensor(gr.fingers, dtype=torch.float32)[None])[0].numpy() @ gr.R_ow.T + gr.t_ow
+    assert hull.exact_sdf(v).min() > -0.0025  # no finger inside the hull, so none in the cup

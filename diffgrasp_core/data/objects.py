@@ -14,6 +14,10 @@ import trimesh
 # Mirrors the paper's 5 held-out GRAB objects (apple, toothbrush, train, cubelarge, phone).
 HELD_OUT = ("ycb_013_apple", "toothbrush", "ycb_072-b_toy_airplane", "cube_large", "phone")
 
+# Open containers: their cavity is plugged (convex hull) for grasp synthesis, so a thumb cannot
+# dive into the cup; contact and penetration are still measured on the real mesh.
+HOLLOW = ("ycb_019_pitcher_base", "ycb_024_bowl", "ycb_025_mug", "ycb_065-c_cups", "ycb_065-f_cups", "ycb_065-j_cups")
+
 # YCB meshes used (too small, too large, thin plates and chains are left out)
 YCB_NAMES = (
     "002_master_chef_can", "003_cracker_box", "004_sugar_box", "005_tomato_soup_can", "006_mustard_bottle",
@@ -87,6 +91,12 @@ def catalogue_mesh(object_id: str) -> trimesh.Trimesh:
     lo, hi = m.vertices.min(0), m.vertices.max(0)
     m.apply_translation([-(lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, -lo[2]])
     return m
+
+
+def grasp_mesh(object_id: str) -> trimesh.Trimesh:
+    """The surface grasps are synthesised on: the mesh itself, or its convex hull for HOLLOW ones."""
+    m = catalogue_mesh(object_id)
+    return m.convex_hull if object_id in HOLLOW else m
 
 
 def catalogue(include_ycb: bool = True) -> dict[str, CatalogueObject]:

@@ -26,7 +26,7 @@ from ..rotations import rotation_about as _rot
 from .clips import Clip, write_objects_json
 from .hand import RELAXED, FINGERS, HandGeometry, joint_axes, synthesize_grasp
 from .ik import IKTargets, initial_stance, solve_ik
-from .objects import HELD_OUT, catalogue, catalogue_mesh
+from .objects import HELD_OUT, HOLLOW, catalogue, catalogue_mesh, grasp_mesh
 
 GENERATOR_VERSION = 1
 FPS = 15.0
@@ -238,10 +238,10 @@ def make_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: dict
 
 
 def make_clips(indices, seed: int, body: BodyModel, objects: dict, geoms: dict,
-               ik_iters: int = 150) -> list[tuple[Clip | None, dict]]:
+               ik_iters: int = 150, grasp_sdfs: dict | None = None) -> list[tuple[Clip | None, dict]]:
     """Several clips with one batched IK (clips concatenated along the frame axis: the IK's
     cost is nearly flat in the number of frames on this CPU)."""
-    prepared = [prepare_clip(i, seed, body, objects, geoms) for i in indices]
+    prepared = [prepare_clip(i, seed, body, objects, geoms, grasp_sdfs) for i in indices]
     live = [k for k, (ctx, _) in enumerate(prepared) if ctx is not None]
     out = [(None, info) for _, info in prepared]
     if not live:
@@ -295,7 +295,8 @@ def _refine_two_handed(body, betas, tg, res, segment, ctxs):
     return solve_ik(body, betas, tg2, iters=60, lr=0.005, segment=segment, init=res, rot_weight=60.0)
 
 
-def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: dict) -> tuple[dict | None, dict]:
+def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: dict,
+                 grasp_sdfs: dict | None = None) -> tuple[dict | None, dict]:
     """Everything before the IK: scene, grasps, object trajectory, wrist targets."""
     rng = np.random.default_rng([seed, index])
     info: dict = {"index": index}
@@ -331,6 +332,7 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
 
     # grasps in the object frame
     sdf = g.sdf_grid(64)
+    gsdf = (grasp_sdfs or {}).get(oid, sdf)  # plugged cavity for open containers
     grasps = {}
     for h in (hands[:1] if program == "handover" else hands):
         hand = HandGeometry(body, betas, h)
@@ -346,7 +348,7 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
             kind = "pinch"
         else:
             kind = "power" if rng.random() < 0.8 else "top"
-        gr = synthesize_grasp(hand, sdf, extent, kind, a_obj, rng)
+        gr = synthesize_grasp(hand, gsdf, extent, kind, a_obj, rng)
         if gr is None:
             info["reject"] = "grasp"
             return None, info
@@ -365,7 +367,7 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
     if program == "handover":
         keys, t_b, t_place, H = _handover_keys(rng, P0, t_grasp, ref, first, off)
         second = hands[1]
-        gb = _second_grasp(body, betas, second, prim, first, H, ref, sdf, extent, obj.grasp, rng)
+        gb = _second_grasp(body, betas, second, prim, first, H, ref, gsdf, extent, obj.grasp, rng)
         if gb is None:
             info["reject"] = "handover grasp"
             return None, info
@@ -577,29 +579,37 @@ def _init_worker(out: str, object_ids: list[str]) -> None:
     cat = catalogue()
     _W["body"] = load_body_model()
     _W["objects"] = {o: cat[o] for o in object_ids}
-    geoms = {}
+    geoms, grasp_sdfs = {}, {}
     for o in object_ids:
         m = catalogue_mesh(o)
-        g = object_from_arrays(m.vertices, m.faces, o)
-        f = Path(out) / "objects" / f"{o}.sdf64.npz"
-        if f.is_file():
-            from ..geometry import SDFGrid
+        geoms[o] = g = object_from_arrays(m.vertices, m.faces, o)
+        g._sdf = _cached_grid(Path(out) / "objects" / f"{o}.sdf64.npz", g)
+        if o in HOLLOW:
+            h = grasp_mesh(o)
+            grasp_sdfs[o] = _cached_grid(Path(out) / "objects" / f"{o}.hull_sdf64.npz",
+                                         object_from_arrays(h.vertices, h.faces, o))
+    _W["geoms"], _W["grasp_sdfs"] = geoms, grasp_sdfs
 
-            z = np.load(f)
-            g._sdf = SDFGrid(torch.as_tensor(z["values"]), torch.as_tensor(z["lo"]), torch.as_tensor(z["hi"]))
-        else:
-            grid = g.sdf_grid(64)
-            tmp = f.with_suffix(f".{os.getpid()}.tmp.npz")
-            np.savez(tmp, values=grid.values.numpy(), lo=grid.lo.numpy(), hi=grid.hi.numpy())
-            os.replace(tmp, f)
-        geoms[o] = g
-    _W["geoms"] = geoms
+
+def _cached_grid(f: Path, g):
+    """g's 64^3 SDF grid, read from or written (atomically) to ``f``."""
+    from ..geometry import SDFGrid
+
+    try:
+        with np.load(f) as z:
+            return SDFGrid(torch.as_tensor(z["values"]), torch.as_tensor(z["lo"]), torch.as_tensor(z["hi"]))
+    except (OSError, ValueError, KeyError, EOFError):
+        grid = g.sdf_grid(64)
+        tmp = f.with_suffix(f".{os.getpid()}.tmp.npz")
+        np.savez(tmp, values=grid.values.numpy(), lo=grid.lo.numpy(), hi=grid.hi.numpy())
+        os.replace(tmp, f)
+        return grid
 
 
 def _run_batch(args) -> list[dict]:
     out, seed, group = args
     t = time.time()
-    made = make_clips(group, seed, _W["body"], _W["objects"], _W["geoms"])
+    made = make_clips(group, seed, _W["body"], _W["objects"], _W["geoms"], grasp_sdfs=_W["grasp_sdfs"])
     dt = (time.time() - t) / len(group)
     results = []
     with open(Path(out) / "logs" / f"{os.getpid()}.jsonl", "a") as f:
