@@ -85,3 +85,22 @@ def test_open_containers_are_grasped_on_their_plugged_hull(body):
     assert gr is not None
     v = hand.local_aa(torch.as_tensor(gr.fingers, dtype=torch.float32)[None])[0].numpy() @ gr.R_ow.T + gr.t_ow
     assert hull.exact_sdf(v).min() > -0.0025  # no finger inside the hull, so none in the cup
+
+
+def test_switching_hands_through_the_table(body, monkeypatch):
+    """Release and regrasp with the other hand: one hand holds, then nobody, then the other."""
+    from diffgrasp_core.data import synth as S
+
+    monkeypatch.setattr(S, "SWITCH_SHARE", 1.0)
+    monkeypatch.setattr(S, "HANDOVER_SHARE", 0.0)
+    cat = catalogue()
+    m = catalogue_mesh("ycb_017_orange")
+    geoms = {"ycb_017_orange": object_from_arrays(m.vertices, m.faces, "ycb_017_orange")}
+    (clip, info), = S.make_clips([3], 9, body, {"ycb_017_orange": cat["ycb_017_orange"]}, geoms)
+    assert clip is not None, info
+    assert info["program"] == "switch" and clip.extra["hands"] in ("left+right", "right+left")
+    first = 0 if clip.extra["hands"].startswith("left") else 1
+    c = clip.contact
+    on_first, on_second = np.nonzero(c[:, first])[0], np.nonzero(c[:, 1 - first])[0]
+    assert len(on_first) > 10 and len(on_second) > 10 and on_first.mean() < on_second.mean()
+    assert info["sliding_mm_s"] < 1.0 and info["support"] == 1.0

@@ -34,6 +34,7 @@ N_SUBJECTS = 10
 TEST_SUBJECTS = ("s9", "s10")
 PROGRAMS = ("lift_place", "carry", "to_mouth", "inspect", "shake", "pour")
 HANDOVER_SHARE = 0.15
+SWITCH_SHARE = 0.12
 J = fmt.JOINT_INDEX
 
 
@@ -191,6 +192,38 @@ def _handover_keys(rng, P0: np.ndarray, t0: float, ref: dict, first: str, off: n
     return keys, t_b, t, H
 
 
+def _switch_keys(rng, P0: np.ndarray, t0: float, ref: dict, first: str, off: np.ndarray):
+    """Lift with the first hand, put it down nearer the middle, let go; the other hand picks it
+    up there, lifts it and puts it down on its own side. Returns (keys, first hand's release,
+    second hand's grasp, end time, the put-down pose in the middle)."""
+    R0, c0 = P0[:3, :3], P0[:3, 3]
+    keys = [(t0, P0)]
+    t = t0 + rng.uniform(0.15, 0.3)
+    keys.append((t, P0))
+    t += rng.uniform(0.6, 1.0)
+    keys.append((t, _T(R0, c0 + np.array([0, 0, rng.uniform(0.1, 0.25)]))))
+    mid = np.array([c0[0] * rng.uniform(0.0, 0.4), c0[1] + rng.uniform(-0.05, 0.05), c0[2]])
+    Rm = _rot([0, 0, 1], rng.uniform(-0.5, 0.5)) @ R0
+    t += rng.uniform(0.7, 1.1)
+    keys.append((t, _T(Rm, mid + np.array([0, 0, 0.06]))))
+    t += rng.uniform(0.4, 0.6)
+    M = _T(Rm, mid)
+    keys.append((t, M))
+    t_a_release = t + rng.uniform(0.1, 0.2)
+    t_b = t_a_release + rng.uniform(0.5, 0.9)  # the other hand arrives as the first leaves
+    t = t_b + rng.uniform(0.15, 0.3)
+    keys.append((t, M))
+    t += rng.uniform(0.6, 1.0)
+    keys.append((t, _T(Rm, mid + np.array([0, 0, rng.uniform(0.1, 0.25)]))))
+    place = np.array([-c0[0] + rng.uniform(-0.05, 0.05), c0[1] + rng.uniform(-0.05, 0.05), c0[2]])
+    Rp = _rot([0, 0, 1], rng.uniform(-0.4, 0.4)) @ Rm
+    t += rng.uniform(0.7, 1.1)
+    keys.append((t, _T(Rp, place + np.array([0, 0, 0.06]))))
+    t += rng.uniform(0.4, 0.6)
+    keys.append((t, _T(Rp, place)))
+    return keys, t_a_release, t_b, t, M
+
+
 def _second_grasp(body, betas, second, prim, first, H, ref, sdf, extent, grasp_class, rng):
     """The receiving hand's grasp in a hand-over: from the side the first palm leaves free (or
     over the top), its fingers stopping on the first hand as on the object (no overlap)."""
@@ -267,7 +300,7 @@ def _refine_two_handed(body, betas, tg, res, segment, ctxs):
     """Two hands on one object (large objects; the hand-over): after the first IK the object
     follows one hand, so the other hand's own IK error would read as sliding. A short
     warm-started pass aims the second wrist at the pose its grasp asks for on that object."""
-    if not any(len(c["grasps"]) == 2 for c in ctxs):
+    if not any(len(c["grasps"]) == 2 and (c["held_h"]["left"] & c["held_h"]["right"]).any() for c in ctxs):
         return res
     rm = axis_angle_to_matrix(res.poses)
     with torch.no_grad():
@@ -279,8 +312,10 @@ def _refine_two_handed(body, betas, tg, res, segment, ctxs):
         start += c["T"]
         if len(c["grasps"]) != 2:
             continue
-        P = _object_from_wrists(out, sl, c)
         both = c["held_h"]["left"] & c["held_h"]["right"]
+        if not both.any():  # a switch through the table: never two hands at once
+            continue
+        P = _object_from_wrists(out, sl, c)
         second = [h for h in c["grasps"] if h != c["first"]][0]
         si, fi = (0, 1) if second == "left" else (1, 0)
         gs = c["grasps"][second]
@@ -325,8 +360,12 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
     else:
         hands = ("right",) if x0 < -0.06 else ("left",) if x0 > 0.06 else (("right",) if rng.random() < 0.6 else ("left",))
         program = PROGRAMS[rng.integers(len(PROGRAMS))]
-        if extent.max() >= 0.15 and rng.random() < HANDOVER_SHARE:  # two hands fit on long objects only
+        u = rng.random()
+        if extent.max() >= 0.15 and u < HANDOVER_SHARE:  # two hands fit on long objects only
             program = "handover"  # picked up by one hand, passed to the other, put down by it
+            hands = (hands[0], "left" if hands[0] == "right" else "right")
+        elif u > 1 - SWITCH_SHARE:
+            program = "switch"  # put down and released by one hand, picked up again by the other
             hands = (hands[0], "left" if hands[0] == "right" else "right")
     info.update(object=oid, subject=f"s{sub + 1}", hands=list(hands), program=program, table_h=table_h)
 
@@ -334,7 +373,7 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
     sdf = g.sdf_grid(64)
     gsdf = (grasp_sdfs or {}).get(oid, sdf)  # plugged cavity for open containers
     grasps = {}
-    for h in (hands[:1] if program == "handover" else hands):
+    for h in (hands[:1] if program in ("handover", "switch") else hands):
         hand = HandGeometry(body, betas, h)
         sh = ref["shoulder"][h]
         a_world = np.array([P0[0, 3] - sh[0], P0[1, 3] - sh[1], 0.0])
@@ -358,7 +397,7 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
     idle0 = rng.uniform(0.2, 0.6)
     reach = rng.uniform(0.7, 1.2)
     t_grasp = idle0 + reach
-    first = hands[0] if program == "handover" else hands[-1]  # the hand the object follows first
+    first = hands[0] if program in ("handover", "switch") else hands[-1]  # the hand the object follows first
     prim = grasps[first]
     off = P0[:3, 3] - (P0 @ _T(prim.R_ow, prim.t_ow))[:3, 3]
     off[2] = 0.0 if large else off[2]
@@ -374,6 +413,21 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
         grasps[second] = gb
         t_release = t_place + rng.uniform(0.1, 0.25)
         timing[first] = (t_grasp - 0.3, t_grasp, t_b + rng.uniform(0.3, 0.5), rng.uniform(0.7, 1.0))
+        timing[second] = (t_b - 0.3, t_b, t_release, rng.uniform(0.7, 1.1))
+    elif program == "switch":
+        keys, t_a_release, t_b, t_place, M = _switch_keys(rng, P0, t_grasp, ref, first, off)
+        second = hands[1]
+        hand_b = HandGeometry(body, betas, second)
+        sh = ref["shoulder"][second]
+        a_obj = M[:3, :3].T @ np.array([M[0, 3] - sh[0], M[1, 3] - sh[1], 0.0])
+        kind = "top" if (obj.grasp == "flat" or extent[2] < 0.045) else ("pinch" if obj.grasp == "pinch" else "power")
+        gb = synthesize_grasp(hand_b, gsdf, extent, kind, a_obj / np.linalg.norm(a_obj), rng)
+        if gb is None:
+            info["reject"] = "grasp"
+            return None, info
+        grasps[second] = gb
+        t_release = t_place + rng.uniform(0.1, 0.25)
+        timing[first] = (t_grasp - 0.3, t_grasp, t_a_release, rng.uniform(0.7, 1.0))
         timing[second] = (t_b - 0.3, t_b, t_release, rng.uniform(0.7, 1.1))
     else:
         keys, t_place, shake = _program_keys(rng, program, P0, t_grasp, ref, first, off)
