@@ -59,6 +59,14 @@ def render_body_sheet(model, out_path: str | Path, betas=None) -> Path:
     return out
 
 
+def _clip_view(global_orient0: np.ndarray):
+    """(the body's horizontal forward, a view direction from its front-right and above) at frame 0."""
+    fwd = global_orient0[:, 2].copy()
+    fwd[2] = 0
+    fwd /= np.linalg.norm(fwd) + 1e-9
+    return fwd, fwd + np.cross(np.array([0, 0, 1.0]), fwd) * 0.8 + np.array([0, 0, 0.45])
+
+
 def _table_mesh(clip, forward=None):
     """A table top (60 x 45 cm slab, 3 cm thick) under the object's starting pose, for pictures of
     synthetic clips (their object starts on a table whose top is the object's base)."""
@@ -114,11 +122,7 @@ def render_clip_sheet(model, clips_and_meshes, out_path: str | Path, frames_per_
             V = model(rm, torch.as_tensor(clip.betas)[None].expand(len(idx), -1), torch.as_tensor(clip.transl[idx]),
                       vertices="all").vertices.numpy()
         # view from the body's front-right at frame 0
-        fwd = rm[0, 0][:, 2].numpy()
-        fwd[2] = 0
-        fwd /= np.linalg.norm(fwd) + 1e-9
-        side = np.cross(np.array([0, 0, 1.0]), fwd)
-        view = fwd * 1.0 + side * 0.8 + np.array([0, 0, 0.45])
+        fwd, view = _clip_view(rm[0, 0].numpy())
         tab = _table_mesh(clip, fwd) if table else None
         for c, f in enumerate(idx):
             allv, allf, cols = _scene(V[c], faces, clip, mesh, f, tab)
@@ -180,10 +184,7 @@ def render_clip_gif(model, clip, mesh, out_path: str | Path, every: int = 2, siz
         V = model(rm, torch.as_tensor(clip.betas)[None].expand(len(idx), -1), torch.as_tensor(clip.transl[idx]),
                   vertices="all").vertices.numpy()
     faces = model.faces.numpy()
-    fwd = rm[0, 0][:, 2].numpy()
-    fwd[2] = 0
-    fwd /= np.linalg.norm(fwd) + 1e-9
-    view = fwd + np.cross(np.array([0, 0, 1.0]), fwd) * 0.8 + np.array([0, 0, 0.45])
+    fwd, view = _clip_view(rm[0, 0].numpy())
     tab = _table_mesh(clip, fwd)
     frames = []
     lims = None

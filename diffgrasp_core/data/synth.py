@@ -265,11 +265,6 @@ def _object_from_wrists(out, sl, ctx):
     return P
 
 
-def make_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: dict) -> tuple[Clip | None, dict]:
-    """One clip (or None with the reason in the info dict)."""
-    return make_clips([index], seed, body, objects, geoms)[0]
-
-
 def make_clips(indices, seed: int, body: BodyModel, objects: dict, geoms: dict,
                ik_iters: int = 150, grasp_sdfs: dict | None = None) -> list[tuple[Clip | None, dict]]:
     """Several clips with one batched IK (clips concatenated along the frame axis: the IK's
@@ -481,13 +476,12 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
         Wt[app] = interpolate_keys(k_app, times[app])
         Wt[hh] = W_hold[hh]
         Wt[ret] = interpolate_keys(k_ret, times[ret])
-        t_grasp, t_release = t_grasp_h, t_release_h
         wpos[:, hi] = torch.as_tensor(Wt[:, :3, 3], dtype=torch.float32)
         wrot[:, hi] = torch.as_tensor(Wt[:, :3, :3], dtype=torch.float32)
         wgt = np.ones(T)
         wgt[hh] = 4.0  # held: the object will follow the reached wrist, so keep it on target
         wgt[times < idle_h] = 0
-        wgt[times > t_release + retreat] = 0
+        wgt[times > t_release_h + retreat] = 0
         ww[:, hi] = torch.as_tensor(wgt, dtype=torch.float32)
         # fingers: open while reaching, close over 0.2 s at the grasp, open at release, relax after
         open_ = np.array([0.15, 0.15, 0.1] * 4 + [-0.2, 0.1, 0.1])
@@ -497,14 +491,14 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
             if tt < t_pre:
                 w = _minjerk((tt - idle_h) / max(t_pre - idle_h, 1e-6))
                 th[f] = relaxed * (1 - w) + open_ * w
-            elif tt < t_grasp - 0.2:
+            elif tt < t_grasp_h - 0.2:
                 th[f] = open_
-            elif tt <= t_release:
-                w = _minjerk((tt - (t_grasp - 0.2)) / 0.2)
+            elif tt <= t_release_h:
+                w = _minjerk((tt - (t_grasp_h - 0.2)) / 0.2)
                 th[f] = open_ * (1 - w) + grasp_th * w
             else:
-                w = _minjerk((tt - t_release) / 0.25)
-                w2 = _minjerk((tt - t_release - 0.25) / max(retreat - 0.25, 1e-6))
+                w = _minjerk((tt - t_release_h) / 0.25)
+                w2 = _minjerk((tt - t_release_h - 0.25) / max(retreat - 0.25, 1e-6))
                 th[f] = (grasp_th * (1 - w) + open_ * w) * (1 - w2) + relaxed * w2
         hands_aa[:, 15 * hi:15 * hi + 15] = th[:, :, None] * axes
     look = torch.as_tensor(P[:, :3, 3] + P[:, :3, :3] @ g.centroid, dtype=torch.float32)
@@ -738,6 +732,7 @@ def write_manifest(out: Path, seed: int) -> dict:
     files = sorted((out / "clips").glob("*.npz"))
     split = {"train": [], "val": [], "test_objects": [], "test_subjects": []}
     stats = {"programs": {}, "hands": {"one": 0, "two": 0}, "contact_frames": 0, "frames": 0}
+    windows = 0
     for f in files:
         c = Clip.load(f)
         cid = c.clip_id
@@ -753,6 +748,7 @@ def write_manifest(out: Path, seed: int) -> dict:
         stats["programs"][p] = stats["programs"].get(p, 0) + 1
         stats["hands"]["two" if "+" in str(c.extra.get("hands", "")) else "one"] += 1
         stats["frames"] += c.frames
+        windows += max(0, (c.frames - 30) // 15 + 1)
         stats["contact_frames"] += int(c.contact.any(1).sum()) if c.contact is not None else 0
     (out / "split.json").write_text(json.dumps(split))
     rejects = {}
@@ -769,7 +765,7 @@ def write_manifest(out: Path, seed: int) -> dict:
     manifest = {
         "generator_version": GENERATOR_VERSION, "seed": seed, "fps": FPS, "clips": len(files),
         "attempts": len(logs), "rejected": len(logs) - len(kept), "reject_reasons": rejects,
-        "windows_30_stride_15": int(sum(max(0, (Clip.load(f).frames - 30) // 15 + 1) for f in files)),
+        "windows_30_stride_15": windows,
         "split_sizes": {k: len(v) for k, v in split.items()}, "statistics": stats,
         "contact_ratio": stats["contact_frames"] / max(stats["frames"], 1), "kept_metrics": dist,
         "held_out_objects": list(HELD_OUT), "test_subjects": list(TEST_SUBJECTS),
