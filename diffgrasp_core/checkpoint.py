@@ -26,10 +26,11 @@ class LoadedModel:
     basis: torch.Tensor  # (n_basis, 3)
     config: dict
     path: Path
+    extra: dict = None  # optional arrays saved with the stats (e.g. hand_contact_rest (2, K, 3))
 
 
 def save_model(folder: str | Path, net: torch.nn.Module, stats: NormStats, basis: torch.Tensor, config: dict,
-               dtype: torch.dtype | None = None) -> Path:
+               dtype: torch.dtype | None = None, extra: dict | None = None) -> Path:
     from safetensors.torch import save_file
 
     f = Path(folder)
@@ -44,6 +45,8 @@ def save_model(folder: str | Path, net: torch.nn.Module, stats: NormStats, basis
     tmp.replace(f / "model.safetensors")
     st = stats.state_dict()
     st["bps_basis"] = torch.as_tensor(basis, dtype=torch.float32).contiguous()
+    for k, v in (extra or {}).items():
+        st[k] = torch.as_tensor(v, dtype=torch.float32).contiguous()
     save_file(st, str(f / "stats.safetensors"))
     (f / "config.json").write_text(json.dumps(cfg, indent=1, sort_keys=True))
     return f
@@ -83,4 +86,5 @@ def load_model(folder: str | Path, device: str | torch.device = "cpu") -> Loaded
         raise CheckpointError(f"{f / 'stats.safetensors'}: {e}") from e
     if "bps_basis" not in st or tuple(st["bps_basis"].shape) != (cfg.n_basis, 3):
         raise CheckpointError(f"{f / 'stats.safetensors'}: bps_basis missing or not ({cfg.n_basis}, 3)")
-    return LoadedModel(net.to(device).eval(), stats.to(device), st["bps_basis"].to(device), config, f)
+    extra = {k: v.to(device) for k, v in st.items() if k != "bps_basis" and k not in stats.state_dict()}
+    return LoadedModel(net.to(device).eval(), stats.to(device), st["bps_basis"].to(device), config, f, extra)

@@ -11,6 +11,8 @@ from .body.model import BodyModelError
 from .checkpoint import CheckpointError
 from .data.clips import DataError
 from .geometry import GeometryError
+from .guidance import Cancelled
+from .api import RequestError
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -82,6 +84,117 @@ def _cmd_prepare(args) -> int:
     return 0
 
 
+class _Progress:
+    """A one-line progress bar on a terminal (stderr), a line per 10% otherwise."""
+
+    def __init__(self, enabled: bool = True):
+        self.tty = sys.stderr.isatty()
+        self.enabled = enabled
+        self.t0 = time.time()
+        self.last = -1
+
+    def __call__(self, frac: float, stage: str) -> None:
+        if not self.enabled:
+            return
+        el = time.time() - self.t0
+        eta = el / frac * (1 - frac) if frac > 0.02 else float("nan")
+        if self.tty:
+            bar = "#" * int(frac * 30)
+            sys.stderr.write(f"\r[{bar:<30}] {frac * 100:5.1f}% {stage:<22} {el:5.1f}s elapsed, ETA {eta:4.0f}s ")
+            if frac >= 1:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+        elif int(frac * 10) != self.last:
+            self.last = int(frac * 10)
+            print(f"[generate] {frac * 100:3.0f}% {stage} ({el:.1f}s)", file=sys.stderr, flush=True)
+
+
+def _parse_floats(text, what: str, n: int | None = None) -> list[float]:
+    from .api import RequestError
+
+    try:
+        vals = [float(v) for v in str(text).split(",") if v.strip()]
+    except ValueError:
+        raise RequestError(f"{what}: expected comma-separated numbers, got {text!r}") from None
+    if n is not None and len(vals) != n:
+        raise RequestError(f"{what}: expected {n} comma-separated numbers, got {len(vals)}")
+    return vals
+
+
+def _request_from_args(args):
+    from .api import GraspRequest, read_motion_json
+
+    mot = read_motion_json(args.motion)
+    return GraspRequest(
+        fps=mot["fps"], matrices=mot.get("matrices"), keyframes=mot.get("keyframes"),
+        first_frame=int(mot.get("first_frame", 0)), mesh_path=args.object,
+        betas=tuple(_parse_floats(args.betas, "--betas")) if getattr(args, "betas", None) else (),
+        gender=getattr(args, "gender", "neutral"), body_model=getattr(args, "body_model", None),
+        model=getattr(args, "model", None),
+        start=tuple(_parse_floats(args.start, "--start", 3)) if getattr(args, "start", None) else None,
+        sampler=getattr(args, "sampler", "fast"), steps=getattr(args, "steps", None),
+        guidance=not getattr(args, "no_guidance", False), samples=getattr(args, "samples", 1),
+        seed=getattr(args, "seed", 0))
+
+
+def _cmd_generate(args) -> int:
+    from .api import generate
+
+    req = _request_from_args(args)
+    out = Path(args.out)
+    if out.suffix != ".npz":
+        from .api import RequestError
+
+        raise RequestError(f"--out must end in .npz, got {out.name}")
+    m = generate(req, progress=_Progress(not args.quiet))
+    paths = [m.save(out)]
+    for i, alt in enumerate(m.alternatives, 1):
+        paths.append(alt.save(out.with_name(f"{out.stem}_{i}.npz")))
+    for w in m.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    print(f"wrote {', '.join(str(p) for p in paths)} ({len(m.frames)} frames at {m.fps:g} fps, "
+          f"{m.timings['total']:.1f} s)")
+    for k, v in m.metrics.items():
+        print(f"  {k:28s} {v:.4g}")
+    return 0
+
+
+def _cmd_evaluate(args) -> int:
+    import json
+
+    import numpy as np
+
+    from .api import GraspMotion, RequestError, _object_geometry, get_body, load_motion_npz, object_track, motion_metrics
+
+    req = _request_from_args(args)
+    d = load_motion_npz(args.motion_npz)
+    frames, R, t = object_track(req)
+    if len(d["trans"]) != len(frames):
+        raise RequestError(f"{args.motion_npz} has {len(d['trans'])} frames, the motion file {len(frames)}: "
+                           "evaluate a result against the motion it was generated for")
+    g = _object_geometry(req)
+    gender = str(d.get("gender", np.array("neutral")))
+    body = get_body(args.body_model, gender)
+    P = np.tile(np.eye(4), (len(frames), 1, 1))
+    P[:, :3, :3], P[:, :3, 3] = R, t
+    m = GraspMotion(fps=float(req.fps), frames=frames, trans=d["trans"], poses=d["poses"].reshape(len(frames), -1),
+                    betas=d["betas"], gender=gender, contact=np.zeros((len(frames), 2), bool), object_poses=P,
+                    body_model=str(d.get("body_model", "")), seed=0)
+    metrics = motion_metrics(body, m, g, every=max(1, int(round(req.fps / 15.0))))  # as generate
+    if args.json:
+        print(json.dumps(metrics, indent=1))
+    else:
+        for k, v in metrics.items():
+            print(f"{k:28s} {v:.4g}")
+    return 0
+
+
+def _cmd_bench(args) -> int:
+    from .bench import run_bench
+
+    return run_bench(model=args.model, quick=args.quick)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="diffgrasp", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -132,6 +245,39 @@ def build_parser() -> argparse.ArgumentParser:
                     help="allow unpickling the dataset's files (only under --root)")
     pr.set_defaults(func=_cmd_prepare)
 
+    ge = sub.add_parser("generate", help="generate a grasp motion for an object motion (MOTION.json)")
+    ge.add_argument("--object", required=True, help="object mesh (obj, ply, stl, glb, off) in its local frame, metres")
+    ge.add_argument("--motion", required=True,
+                    help='MOTION.json: {"fps": F, "keyframes": [{"frame", "location", "rotation_quaternion"}]} '
+                         'or {"fps": F, "matrices": [4x4, ...]} (world, metres, z-up, floor 0)')
+    ge.add_argument("--out", required=True, help="OUT.npz (more candidates: OUT_1.npz, ...)")
+    ge.add_argument("--seed", type=int, default=0)
+    ge.add_argument("--steps", type=int, default=None, help="diffusion steps (default: the sampler's)")
+    ge.add_argument("--sampler", choices=["fast", "paper"], default="fast",
+                    help="fast (default) or paper: the authors' 1000-step sampler with their guidance schedule")
+    ge.add_argument("--no-guidance", action="store_true", help="plain sampling, no reconstruction guidance")
+    ge.add_argument("--samples", type=int, default=1, help="candidates, ranked by plausibility (best -> OUT.npz)")
+    ge.add_argument("--body-model", default=None, help="folder with your SMPL-X files (default: the free body)")
+    ge.add_argument("--gender", default="neutral", help="neutral, male or female (with real SMPL-X files)")
+    ge.add_argument("--betas", default=None, help="comma-separated shape coefficients (up to 10)")
+    ge.add_argument("--start", default=None, help="X,Y,HEADING: pin the pelvis' start (m, m, radians from +x)")
+    ge.add_argument("--model", default=None, help="model folder (default: the bundled model)")
+    ge.add_argument("--quiet", action="store_true", help="no progress bar")
+    ge.set_defaults(func=_cmd_generate)
+
+    ev = sub.add_parser("evaluate", help="plausibility metrics of a generated motion")
+    ev.add_argument("motion_npz", help="a generated OUT.npz")
+    ev.add_argument("--object", required=True)
+    ev.add_argument("--motion", required=True, help="the MOTION.json it was generated for")
+    ev.add_argument("--body-model", default=None)
+    ev.add_argument("--json", action="store_true", help="print JSON")
+    ev.set_defaults(func=_cmd_evaluate)
+
+    be = sub.add_parser("bench", help="time the default and the paper-faithful sampler (30 frames, 10 s)")
+    be.add_argument("--model", default=None)
+    be.add_argument("--quick", action="store_true", help="the 30-frame clip only")
+    be.set_defaults(func=_cmd_bench)
+
     fx = sub.add_parser("make-fixture", help="write the tiny test dataset (a body carrying a box)")
     fx.add_argument("--out", required=True)
     fx.add_argument("--clips", type=int, default=4)
@@ -144,9 +290,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (BodyModelError, CheckpointError, DataError, GeometryError) as e:
+    except (BodyModelError, CheckpointError, DataError, GeometryError, RequestError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except Cancelled:
+        print("cancelled", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

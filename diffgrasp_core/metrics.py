@@ -44,6 +44,20 @@ class MotionGeometry:
     obj_rot: np.ndarray  # (T, 3, 3)
     obj_transl: np.ndarray  # (T, 3)
     fps: float = 15.0
+    grid: object = None  # optional SDFGrid: exact distances are computed only where it reads < 3 cm
+
+    def sdf(self, local: np.ndarray) -> np.ndarray:
+        """Signed distance of object-frame points (N, 3): exact (libigl) near the surface; where
+        an SDF grid is attached and reads over 3 cm, its value (only thresholds <= 2 cm are used)."""
+        if self.grid is None:
+            return self.obj.exact_sdf(local)
+        import torch
+
+        d = self.grid.query(torch.as_tensor(local, dtype=torch.float32)).numpy().astype(np.float64)
+        near = d < 0.03
+        if near.any():
+            d[near] = self.obj.exact_sdf(local[near])
+        return d
 
     def to_object(self, pts: np.ndarray) -> np.ndarray:
         """World points (T, K, 3) -> object frame."""
@@ -55,7 +69,7 @@ class MotionGeometry:
             out = []
             for ids in self.hand_ids:
                 local = self.to_object(self.vertices[:, ids])
-                out.append(self.obj.exact_sdf(local.reshape(-1, 3)).reshape(local.shape[:2]))
+                out.append(self.sdf(local.reshape(-1, 3)).reshape(local.shape[:2]))
             self._hand_sdf = out
         return self._hand_sdf
 
@@ -139,7 +153,7 @@ def plausibility_metrics(m: MotionGeometry, body_ids_no_hands: np.ndarray | None
     body_pen = 0.0
     if body_ids_no_hands is not None and len(body_ids_no_hands):
         local = m.to_object(m.vertices[:, body_ids_no_hands])
-        d = m.obj.exact_sdf(local.reshape(-1, 3)).reshape(local.shape[:2])
+        d = m.sdf(local.reshape(-1, 3)).reshape(local.shape[:2])
         body_pen = float(np.maximum(-d.min(1), 0).mean() * 1000)
     jerk = 0.0
     if T >= 4:

@@ -1,0 +1,544 @@
+"""The public API: ``GraspRequest`` -> ``generate(request, progress=, cancel=)`` -> ``GraspMotion``.
+
+Flow: validate the request -> object poses at the request's frames -> resampled to 15 Hz
+(positions linearly, rotations by slerp) -> placement (pinned, or chosen from the object's path)
+-> guided sampling (windows for long clips; several candidates ranked by plausibility) ->
+back to the request's frames -> SMPL-X parameters, contacts, metrics, timings.
+
+World: metres, z-up, floor z = 0. The object mesh is in the object's local frame; a pose maps a
+local point p to ``R p + t``. Errors are ``RequestError`` with a one-line message saying what is
+wrong and what to do.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .body.model import BodyModel, BodyModelError, load_body_model
+from .checkpoint import CheckpointError, LoadedModel, load_model
+from .geometry import GeometryError, ObjectGeometry, SDFGrid, load_object, object_from_arrays
+from .guidance import Cancelled
+from .representation import CanonicalFrame, GENDER_INDEX
+from .rotations import (matrix_to_axis_angle, matrix_to_quaternion, quaternion_to_matrix)
+from .sampling import FPS, SAMPLERS, Sampler, SamplerConfig, Scene, quick_scores
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_MODEL = REPO / "models" / "diffgrasp_small"
+MAX_EXTENT, MIN_EXTENT = 2.0, 0.01  # m
+REACH = 1.0  # m: farthest horizontal pelvis-to-object distance a standing body can grasp
+STAND_OFF = 0.5  # m: pelvis-to-object distance at the first grasp (the training data's)
+
+
+class RequestError(ValueError):
+    """A request cannot be generated; the message says what was wrong and what to do."""
+
+
+@dataclass
+class GraspRequest:
+    """What to generate for. Give the object as ``mesh`` (an ObjectGeometry) or ``mesh_path``
+    (a mesh file) or ``vertices``/``faces`` arrays, in its local frame, metres. Give its motion
+    as dense ``matrices`` (T, 4, 4) world poses, one per frame from ``first_frame``, or
+    ``keyframes`` [{"frame", "location", "rotation_quaternion" (w, x, y, z)}] (location linear,
+    rotation slerp between keys)."""
+    fps: float
+    matrices: np.ndarray | None = None
+    keyframes: list | None = None
+    first_frame: int = 0
+    mesh: ObjectGeometry | None = None
+    mesh_path: str | None = None
+    vertices: np.ndarray | None = None
+    faces: np.ndarray | None = None
+    betas: tuple = ()
+    gender: str = "neutral"
+    body_model: str | None = None  # folder with SMPLX_*.npz; None = the bundled free body
+    model: str | None = None  # model folder; None = the bundled model
+    start: tuple | None = None  # (x, y, heading radians from +x) pins the pelvis' start
+    sampler: str = "fast"  # "fast" or "paper"
+    steps: int | None = None  # overrides the sampler's step count
+    guidance: bool = True
+    samples: int = 1
+    seed: int = 0
+    options: dict = field(default_factory=dict)  # further SamplerConfig fields (guide_* for guidance)
+
+
+@dataclass
+class GraspMotion:
+    """SMPL-X parameters per output frame (the request's frames), smplx conventions."""
+    fps: float
+    frames: np.ndarray  # (T,) the request's frame numbers
+    trans: np.ndarray  # (T, 3)
+    poses: np.ndarray  # (T, 165) axis-angle, SMPL-X joint order
+    betas: np.ndarray  # (10,)
+    gender: str
+    contact: np.ndarray  # (T, 2) bool, left, right
+    object_poses: np.ndarray  # (T, 4, 4)
+    body_model: str
+    seed: int
+    metrics: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
+    score: dict = field(default_factory=dict)
+    warnings: list = field(default_factory=list)
+    alternatives: list = field(default_factory=list)  # the other candidates, best first
+
+    def arrays(self) -> dict:
+        return {"trans": self.trans.astype(np.float32), "poses": self.poses.astype(np.float32),
+                "betas": self.betas.astype(np.float32), "gender": np.array(self.gender),
+                "mocap_frame_rate": np.array(self.fps, np.float64), "contact": self.contact.astype(np.uint8),
+                "object_poses": self.object_poses.astype(np.float32), "frames": self.frames.astype(np.int64),
+                "body_model": np.array(self.body_model), "seed": np.array(self.seed),
+                "metrics_json": np.array(json.dumps(self.metrics))}
+
+    def save(self, path: str | Path) -> Path:
+        """Write the .npz atomically (a temporary file renamed on success)."""
+        p = Path(path)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(suffix=".npz", dir=p.parent, prefix=f".{p.stem}.")
+        os.close(fd)
+        try:
+            np.savez(tmp, **self.arrays())
+            os.replace(tmp, p)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        return p
+
+
+def load_motion_npz(path: str | Path) -> dict:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+    except Exception as e:
+        raise RequestError(f"{path}: not a readable motion .npz ({e})") from e
+    for k in ("trans", "poses", "betas"):
+        if k not in d:
+            raise RequestError(f"{path}: has no {k!r} array (not a SMPL-X motion file)")
+    return d
+
+
+# --- motion input ---
+def read_motion_json(path: str | Path) -> dict:
+    """MOTION.json -> {"fps", "matrices" or "keyframes"} (validated later)."""
+    p = Path(path)
+    try:
+        d = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise RequestError(f"motion file {p} does not exist") from None
+    except (OSError, ValueError) as e:
+        raise RequestError(f"{p}: not valid JSON ({e})") from e
+    if not isinstance(d, dict) or "fps" not in d or not ({"keyframes", "matrices"} & set(d)):
+        raise RequestError(f"{p}: expected {{\"fps\": F, \"keyframes\": [...]}} or {{\"fps\": F, \"matrices\": [...]}}")
+    unknown = set(d) - {"fps", "keyframes", "matrices", "first_frame", "comment"}
+    if unknown:
+        raise RequestError(f"{p}: unknown key(s) {', '.join(sorted(unknown))}")
+    return d
+
+
+def _slerp_q(q0: np.ndarray, q1: np.ndarray, w: np.ndarray) -> np.ndarray:
+    dot = np.sum(q0 * q1, -1, keepdims=True)
+    q1 = np.where(dot < 0, -q1, q1)
+    dot = np.clip(np.abs(dot), 0, 1)
+    th = np.arccos(dot)
+    s = np.sin(th)
+    small = s < 1e-6
+    ss = np.where(small, 1, s)
+    a = np.where(small, 1 - w, np.sin((1 - w) * th) / ss)
+    b = np.where(small, w, np.sin(w * th) / ss)
+    q = a * q0 + b * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def interpolate_poses(rot: np.ndarray, transl: np.ndarray, src_t: np.ndarray, dst_t: np.ndarray):
+    """Rigid poses at times src_t (increasing) -> at dst_t: positions linearly, rotations by
+    slerp; clamped at the ends. rot (N, ..., 3, 3), transl (N, ..., 3)."""
+    i1 = np.clip(np.searchsorted(src_t, dst_t, side="right"), 1, len(src_t) - 1)
+    i0 = i1 - 1
+    span = np.maximum(src_t[i1] - src_t[i0], 1e-12)
+    w = np.clip((dst_t - src_t[i0]) / span, 0, 1)
+    if len(src_t) == 1:
+        i0 = i1 = np.zeros_like(i0)
+        w = np.zeros_like(w)
+    q = matrix_to_quaternion(torch.as_tensor(rot, dtype=torch.float64)).numpy()
+    ws = w.reshape((-1,) + (1,) * (q.ndim - 1))
+    qi = _slerp_q(q[i0], q[i1], ws)
+    R = quaternion_to_matrix(torch.as_tensor(qi)).numpy()
+    wt = w.reshape((-1,) + (1,) * (transl.ndim - 1))
+    return R, transl[i0] * (1 - wt) + transl[i1] * wt
+
+
+def _finite(a, what: str) -> np.ndarray:
+    try:
+        arr = np.asarray(a, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise RequestError(f"{what}: not numbers ({e})") from e
+    if not np.isfinite(arr).all():
+        raise RequestError(f"{what} contains NaN or infinity")
+    return arr
+
+
+def object_track(req: GraspRequest) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The object's poses at every request frame: (frames (T,), R (T, 3, 3), t (T, 3))."""
+    fps = req.fps
+    if not isinstance(fps, (int, float)) or not math.isfinite(fps) or fps <= 0:
+        raise RequestError(f"fps must be a positive number, got {fps!r}")
+    if (req.matrices is None) == (req.keyframes is None):
+        raise RequestError("give the object's motion as either matrices or keyframes (exactly one)")
+    if req.matrices is not None:
+        M = _finite(req.matrices, "matrices")
+        if M.ndim != 3 or M.shape[1:] != (4, 4):
+            raise RequestError(f"matrices must be a list of 4x4 matrices, got shape {M.shape}")
+        if len(M) < 2:
+            raise RequestError("the motion needs at least two frames")
+        R, t = M[:, :3, :3], M[:, :3, 3]
+        bad_row = np.abs(M[:, 3] - [0, 0, 0, 1]).max(1) > 1e-6
+        err = np.abs(np.einsum("tji,tjk->tik", R, R) - np.eye(3)).max((1, 2))
+        det = np.linalg.det(R)
+        bad = bad_row | (err > 1e-3) | (det < 0)
+        if bad.any():
+            i = int(np.argmax(bad))
+            what = ("its last row is not (0, 0, 0, 1)" if bad_row[i] else
+                    "it is degenerate (zero scale)" if abs(det[i]) < 1e-9 else
+                    "it mirrors (negative determinant)" if det[i] < 0 else
+                    f"it scales or shears (|R^T R - I| = {err[i]:.3g}); bake the object's scale into the mesh")
+            raise RequestError(f"matrix {i} is not a rigid pose: {what}")
+        # re-orthonormalise tiny drift
+        U, _, Vt = np.linalg.svd(R)
+        R = U @ Vt
+        frames = req.first_frame + np.arange(len(M))
+        return frames, R, t
+    keys = req.keyframes
+    if not isinstance(keys, (list, tuple)) or len(keys) < 2:
+        raise RequestError(f"need at least two keyframes, got {0 if not isinstance(keys, (list, tuple)) else len(keys)}")
+    fr, loc, quat = [], [], []
+    for i, k in enumerate(keys):
+        if not isinstance(k, dict) or not {"frame", "location", "rotation_quaternion"} <= set(k):
+            raise RequestError(f"keyframe {i} needs 'frame', 'location' and 'rotation_quaternion' (w, x, y, z)")
+        fr.append(_finite(k["frame"], f"keyframe {i} frame"))
+        loc.append(_finite(k["location"], f"keyframe {i} location").reshape(-1))
+        quat.append(_finite(k["rotation_quaternion"], f"keyframe {i} rotation_quaternion").reshape(-1))
+        if loc[-1].shape != (3,) or quat[-1].shape != (4,):
+            raise RequestError(f"keyframe {i}: location needs 3 numbers and rotation_quaternion 4 (w, x, y, z)")
+        if np.linalg.norm(quat[-1]) < 1e-8:
+            raise RequestError(f"keyframe {i}: rotation_quaternion is zero")
+    fr = np.array(fr, dtype=np.float64).reshape(-1)
+    if np.any(np.diff(fr) <= 0):
+        i = int(np.argmax(np.diff(fr) <= 0)) + 1
+        raise RequestError(f"keyframe frames must increase: keyframe {i} has frame {fr[i]:g} after {fr[i - 1]:g}")
+    q = np.array(quat)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    Rk = quaternion_to_matrix(torch.as_tensor(q)).numpy()
+    frames = np.arange(int(math.ceil(fr[0] - 1e-9)), int(math.floor(fr[-1] + 1e-9)) + 1)
+    R, t = interpolate_poses(Rk, np.array(loc), fr, frames.astype(np.float64))
+    return frames, R, t
+
+
+def _moving_mask(R: np.ndarray, t: np.ndarray, tol_m: float = 1e-3, tol_rad: float = 0.01) -> np.ndarray:
+    """(T,) frames whose pose differs from the first by more than the tolerances."""
+    dp = np.linalg.norm(t - t[0], axis=1)
+    cosang = (np.einsum("tij,ij->t", R, R[0]) - 1) / 2
+    ang = np.arccos(np.clip(cosang, -1, 1))
+    return (dp > tol_m) | (ang > tol_rad)
+
+
+def choose_placement(R: np.ndarray, t: np.ndarray, centroid: np.ndarray) -> tuple[float, float, float]:
+    """(x, y, heading) for the pelvis: STAND_OFF in front of the object where it first moves,
+    facing it, from the heading (of 72) that keeps the rest of the path most reachable."""
+    c = np.einsum("tij,j->ti", R, centroid) + t
+    step = np.r_[0, np.linalg.norm(np.diff(c, axis=0), axis=1)]
+    moving = step > 1e-4
+    first = int(np.argmax(moving)) - 1 if moving.any() else 0
+    o = c[max(first, 0), :2]
+    path = c[moving | (np.arange(len(c)) == max(first, 0)), :2]
+    best = None
+    for th in np.linspace(-np.pi, np.pi, 72, endpoint=False):
+        f = np.array([math.cos(th), math.sin(th)])
+        p = o - STAND_OFF * f
+        rel = path - p
+        r = np.linalg.norm(rel, axis=1)
+        fwd = rel @ f
+        cost = float(np.sum(np.maximum(r - 0.6, 0) ** 2) + np.sum(np.maximum(0.2 - fwd, 0) ** 2))
+        if best is None or cost < best[0] - 1e-9:
+            best = (cost, float(p[0]), float(p[1]), float(th))
+    return best[1], best[2], best[3]
+
+
+# --- body-side helpers ---
+def hand_subsets(body: BodyModel, model: LoadedModel, per_hand: int = 256) -> dict:
+    """G_HO's vertex subset v_s per hand for this body: the model's contact-rate vertices (stored
+    as rest positions relative to each wrist), mapped to this body's nearest hand vertices; a
+    regular subsample of the hand when the model has none."""
+    from scipy.spatial import cKDTree
+
+    out = {}
+    rest = model.extra.get("hand_contact_rest") if hasattr(model, "extra") else None
+    J0 = body.rest_joints(torch.zeros(body.num_betas))
+    V0 = body.v_template
+    for h, name, wrist in ((0, "left_hand", 20), (1, "right_hand", 21)):
+        ids = body.vertex_set(name)
+        if rest is None:
+            out[h] = ids[:: max(1, len(ids) // per_hand)]
+            continue
+        pts = (V0[ids] - J0[wrist]).numpy()
+        _, nn = cKDTree(pts).query(rest[h].numpy())
+        out[h] = torch.unique(ids[torch.as_tensor(nn)])
+    return out
+
+
+_SDF_CACHE: dict = {}
+
+
+def cached_sdf(geom: ObjectGeometry, resolution: int = 64, cache_dir: str | Path | None = None) -> SDFGrid:
+    """The object's SDF grid, cached in memory and on disk (keyed by the mesh's bytes)."""
+    key = hashlib.sha1(geom.vertices.tobytes() + geom.faces.tobytes() + str(resolution).encode()).hexdigest()[:20]
+    if key in _SDF_CACHE:
+        return _SDF_CACHE[key]
+    root = Path(cache_dir) if cache_dir else Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "diffgrasp"
+    f = root / f"sdf_{key}.npz"
+    grid = None
+    try:
+        with np.load(f) as z:
+            grid = SDFGrid(torch.as_tensor(z["values"]), torch.as_tensor(z["lo"]), torch.as_tensor(z["hi"]))
+    except (OSError, ValueError, KeyError, EOFError):
+        grid = geom.sdf_grid(resolution)
+        try:
+            root.mkdir(parents=True, exist_ok=True)
+            tmp = f.with_suffix(f".{os.getpid()}.tmp.npz")
+            np.savez(tmp, values=grid.values.numpy(), lo=grid.lo.numpy(), hi=grid.hi.numpy())
+            os.replace(tmp, f)
+        except OSError:
+            pass  # a read-only cache is only slower
+    _SDF_CACHE[key] = grid
+    return grid
+
+
+_MODELS: dict = {}
+_BODIES: dict = {}
+
+
+def get_model(path: str | Path | None = None) -> LoadedModel:
+    p = Path(path) if path else DEFAULT_MODEL
+    key = str(p.resolve())
+    if key not in _MODELS:
+        try:
+            _MODELS[key] = load_model(p)
+        except CheckpointError as e:
+            hint = "" if path else " (the bundled model is missing: reinstall, or pass a model folder)"
+            raise RequestError(f"{e}{hint}") from e
+    return _MODELS[key]
+
+
+def get_body(folder: str | None, gender: str) -> BodyModel:
+    key = (str(folder), gender)
+    if key not in _BODIES:
+        try:
+            _BODIES[key] = load_body_model(folder, gender=gender)
+        except (BodyModelError, OSError, ValueError) as e:
+            raise RequestError(f"body model: {e}") from e
+    return _BODIES[key]
+
+
+def _object_geometry(req: GraspRequest) -> ObjectGeometry:
+    try:
+        if req.mesh is not None:
+            g = req.mesh
+        elif req.mesh_path is not None:
+            g = load_object(req.mesh_path)
+        elif req.vertices is not None and req.faces is not None:
+            g = object_from_arrays(req.vertices, req.faces)
+        else:
+            raise RequestError("no object mesh given (mesh, mesh_path or vertices + faces)")
+    except GeometryError as e:
+        raise RequestError(str(e)) from e
+    ext = g.extent
+    if ext > MAX_EXTENT:
+        raise RequestError(f"the object is {ext:.2f} m across, more than {MAX_EXTENT:g} m: is the mesh in "
+                           "centimetres or millimetres? Scale it to metres")
+    if ext < MIN_EXTENT:
+        raise RequestError(f"the object is {ext * 1000:.1f} mm across, less than {MIN_EXTENT * 100:g} cm: is the mesh "
+                           "scaled down (e.g. metres read as kilometres)? Scale it to metres")
+    return g
+
+
+def sampler_config(req: GraspRequest) -> SamplerConfig:
+    if req.sampler not in SAMPLERS:
+        raise RequestError(f"unknown sampler {req.sampler!r}: use one of {', '.join(SAMPLERS)}")
+    cfg = SAMPLERS[req.sampler]
+    kw = dict(req.options)
+    if req.steps is not None:
+        if not 1 <= int(req.steps) <= 1000:
+            raise RequestError(f"steps must be in 1..1000, got {req.steps}")
+        kw["steps"] = int(req.steps)
+    kw["guidance"] = bool(req.guidance) and kw.get("guidance", True)
+    try:
+        return cfg.replace(**kw)
+    except TypeError as e:
+        raise RequestError(f"unknown sampler option: {e}") from e
+
+
+def generate(req: GraspRequest, progress=None, cancel: threading.Event | None = None) -> GraspMotion:
+    """Generate a whole-body grasp motion for the request. ``progress(fraction, stage)`` is
+    called as work proceeds; setting ``cancel`` raises ``Cancelled`` within a second."""
+    t_start = time.perf_counter()
+    timings: dict = {}
+
+    def report(frac, stage):
+        if progress is not None:
+            progress(float(frac), stage)
+
+    report(0.0, "preparing")
+    if not isinstance(req.samples, int) or not 1 <= req.samples <= 64:
+        raise RequestError(f"samples must be an integer in 1..64, got {req.samples!r}")
+    cfg = sampler_config(req)
+    frames, R, t = object_track(req)
+    g = _object_geometry(req)
+    moving = _moving_mask(R, t)
+    if not moving.any():
+        raise RequestError("the object never moves in this clip: there is nothing to grasp "
+                           "(animate it, e.g. lift it, over the frame range)")
+    gender = str(req.gender).lower()
+    if gender not in GENDER_INDEX:
+        raise RequestError(f"unknown gender {req.gender!r}: use neutral, male or female")
+    betas = np.zeros(10, np.float32)
+    b = _finite(req.betas, "betas").reshape(-1) if len(req.betas) else np.zeros(0)
+    if len(b) > 10:
+        raise RequestError(f"at most 10 betas, got {len(b)}")
+    betas[: len(b)] = b
+    model = get_model(req.model)
+    body = get_body(req.body_model, gender)
+    warnings = []
+    trained_genders = model.config.get("genders", ["neutral"])
+    ident_gender = gender if gender in trained_genders else "neutral"
+    if ident_gender != gender:
+        warnings.append(f"the model was trained on {', '.join(trained_genders)} bodies only: its identity input "
+                        f"is set to neutral (the {gender} body is still used for skinning and guidance)")
+    check = cancel
+    if check is not None and check.is_set():
+        raise Cancelled("generation cancelled")
+    # 15 Hz
+    times = (frames - frames[0]) / req.fps
+    duration = float(times[-1])
+    L = int(math.floor(duration * FPS + 1e-6)) + 1
+    t15 = np.arange(L) / FPS
+    if t15[-1] < duration - 1e-6:
+        t15 = np.r_[t15, duration]
+    R15, tr15 = interpolate_poses(R, t, times, t15)
+    centroid = g.centroid
+    if req.start is not None:
+        st = _finite(req.start, "start").reshape(-1)
+        if st.shape != (3,):
+            raise RequestError("start needs three numbers: x, y, heading (radians from +x)")
+        x, y, heading = (float(v) for v in st)
+    else:
+        x, y, heading = choose_placement(R15, tr15, centroid)
+    c = np.einsum("tij,j->ti", R15, centroid) + tr15
+    mv15 = _moving_mask(R15, tr15)
+    dist = np.linalg.norm(c[:, :2] - [x, y], axis=1)
+    far = float(dist[mv15].max()) if mv15.any() else float(dist.max())
+    if far > REACH:
+        hint = ("pin a start near the object's path with --start X,Y,HEADING" if req.start is not None else
+                "the body does not walk: keep the moving object within about a metre of one standing place, "
+                "or split the clip")
+        raise RequestError(f"the object moves {far:.2f} m from the body's start (pelvis at {x:.2f}, {y:.2f}), farther "
+                           f"than any reach (~{REACH:g} m): {hint}")
+    timings["prepare"] = time.perf_counter() - t_start
+    t1 = time.perf_counter()
+    report(0.02, "object distance field")
+    sdf = cached_sdf(g)
+    timings["sdf"] = time.perf_counter() - t1
+    scene = Scene(geom=g, sdf=sdf, obj_rot=torch.as_tensor(R15, dtype=torch.float32),
+                  obj_transl=torch.as_tensor(tr15, dtype=torch.float32), body=body,
+                  betas=torch.as_tensor(betas), ident_gender=ident_gender,
+                  start=CanonicalFrame.placement(x, y, heading), hand_ids=hand_subsets(body, model))
+    sampler = Sampler(model, cfg)
+    seeds = [req.seed + i for i in range(req.samples)]
+    t1 = time.perf_counter()
+    res = sampler.sample(scene, seeds, progress=lambda f, s: report(0.05 + 0.85 * f, s), cancel=cancel)
+    timings.update({f"sample_{k}": v for k, v in res.timings.items()})
+    timings["sample"] = time.perf_counter() - t1
+    report(0.9, "ranking")
+    t1 = time.perf_counter()
+    scores = quick_scores(scene, res)
+    order = sorted(range(len(seeds)), key=lambda i: scores[i]["score"])
+    timings["rank"] = time.perf_counter() - t1
+    motions = []
+    for rank, i in enumerate(order):
+        if cancel is not None and cancel.is_set():
+            raise Cancelled("generation cancelled")
+        m = _to_request_frames(res, i, scene, t15, times, frames, req.fps, R, t, betas, gender, body)
+        m.seed, m.score = seeds[i], scores[i]
+        m.warnings = list(warnings)
+        motions.append(m)
+    report(0.93, "metrics")
+    t1 = time.perf_counter()
+    best = motions[0]
+    best.metrics = motion_metrics(body, best, g, sdf, every=max(1, int(round(req.fps / FPS))))
+    timings["metrics"] = time.perf_counter() - t1
+    timings["total"] = time.perf_counter() - t_start
+    best.timings = timings
+    best.alternatives = motions[1:]
+    report(1.0, "done")
+    return best
+
+
+def _to_request_frames(res, i, scene, t15, times, frames, fps, R, t, betas, gender, body) -> GraspMotion:
+    """Candidate i at 15 Hz -> the request's frames (positions linearly, rotations slerp)."""
+    rm = res.rotmats[i].numpy().astype(np.float64)  # (L, 55, 3, 3)
+    tr = res.transl[i].numpy().astype(np.float64)
+    Rm, trm = interpolate_poses(rm, tr, t15, times)
+    poses = matrix_to_axis_angle(torch.as_tensor(Rm)).numpy().reshape(len(times), -1)
+    # contact per frame from the 15 Hz result (hand within 1 cm of the surface), nearest frame
+    ids = {h: body.vertex_set(n) for h, n in ((0, "left_hand"), (1, "right_hand"))}
+    with torch.no_grad():
+        con = []
+        for h in (0, 1):
+            v = body(res.rotmats[i], scene.betas[None], res.transl[i], vertices=ids[h]).vertices
+            local = torch.einsum("tji,tkj->tki", scene.obj_rot, v - scene.obj_transl[:, None])
+            con.append(scene.sdf.query(local).min(1).values < 0.01)
+        con = torch.stack(con, 1).numpy()
+    near = np.clip(np.round(times * FPS).astype(int), 0, len(t15) - 1)
+    P = np.tile(np.eye(4), (len(times), 1, 1))
+    P[:, :3, :3], P[:, :3, 3] = R, t
+    name = Path(body.data_path).name if getattr(body, "data_path", None) else "body"
+    return GraspMotion(fps=float(fps), frames=np.asarray(frames), trans=trm, poses=poses, betas=betas, gender=gender,
+                       contact=con[near], object_poses=P, body_model=name, seed=0)
+
+
+def motion_metrics(body: BodyModel, m: GraspMotion, geom: ObjectGeometry, sdf: SDFGrid | None = None,
+                   every: int = 1) -> dict:
+    """Plausibility metrics of a motion (every ``every``-th frame), exact SDF near the object."""
+    from .metrics import MotionGeometry, plausibility_metrics
+    from .rotations import axis_angle_to_matrix
+
+    sl = slice(None, None, every)
+    poses = torch.as_tensor(m.poses[sl], dtype=torch.float32).reshape(-1, 55, 3)
+    trans = torch.as_tensor(m.trans[sl], dtype=torch.float32)
+    betas = torch.as_tensor(m.betas, dtype=torch.float32)[None]
+    Vs, Js = [], []
+    with torch.no_grad():
+        for s in range(0, len(poses), 64):
+            out = body(axis_angle_to_matrix(poses[s:s + 64]), betas, trans[s:s + 64], vertices="all")
+            Vs.append(out.vertices.numpy())
+            Js.append(out.joints.numpy())
+    P = m.object_poses[sl]
+    hands = (body.vertex_set("left_hand").numpy(), body.vertex_set("right_hand").numpy())
+    mg = MotionGeometry(np.concatenate(Js), np.concatenate(Vs), hands, geom, P[:, :3, :3], P[:, :3, 3],
+                        fps=m.fps / every)
+    if sdf is not None:
+        mg.grid = sdf
+    allh = np.concatenate(hands)
+    rest = np.setdiff1d(np.arange(body.num_vertices), allh)
+    return plausibility_metrics(mg, body_ids_no_hands=rest[::8])
+
+
+def replace_request(req: GraspRequest, **kw) -> GraspRequest:
+    return dataclasses.replace(req, **kw)

@@ -1,0 +1,320 @@
+"""Guided sampling: scheduler + network + guidance, candidates, long clips by inpainting.
+
+Works at the model's rate (15 Hz) on an object trajectory already in the world frame (z-up,
+floor 0) and a start placement; ``api.generate`` does the resampling, validation and output.
+
+A clip of L frames is cut into windows of T = 30 frames; window k > 0 starts ``T - overlap``
+frames after the previous one (the last is aligned to the clip's end) and is sampled in its own
+canonical frame (its first frame's pelvis at x = y = 0, facing -y: how training windows were cut),
+with the overlap frames imposed (inpainting: at every step the known frames of x_n are replaced by
+their noised values and those of x0 by the known motion), so the motion continues without a seam.
+Each candidate (a batch row, with its own seed) follows its own chain of windows.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from .body.model import BodyModel
+from .checkpoint import LoadedModel
+from .geometry import ObjectGeometry, SDFGrid, bps_encode
+from .guidance import GuidanceConfig, GuidanceContext, check_cancel, guide
+from .representation import (MOTION_DIM, WRISTS, CanonicalFrame, identity_condition, object_condition, pack_motion,
+                             unpack_motion)
+from .scheduler import DDPMScheduler
+
+FPS = 15.0
+
+
+@dataclass(frozen=True)
+class SamplerConfig:
+    """How to sample. ``steps`` respaced diffusion steps (1000 = every step); guidance runs once
+    at the first step n <= ``guide_at`` and, with ``blend``, the guided x0 is mixed into every
+    later step as x0 = w x0_model + (1 - w) x0_guided, w = (n + 1) / N (the authors' release);
+    ``reguide_last`` runs the guidance again on the final x0 (our addition)."""
+    name: str = "fast"
+    steps: int = 50
+    eta: float = 1.0
+    guidance: bool = True
+    guide_at: int = 50
+    blend: bool = True
+    reguide_last: bool = False
+    bf16: bool = True  # a bfloat16 copy of the network for sampling (guidance stays float32)
+    overlap: int = 10  # frames imposed from the previous window in long clips
+    guide: GuidanceConfig = GuidanceConfig()
+
+    def replace(self, **kw) -> "SamplerConfig":
+        g = {k[6:]: kw.pop(k) for k in list(kw) if k.startswith("guide_") and k != "guide_at"}
+        cfg = dataclasses.replace(self, **kw)
+        return dataclasses.replace(cfg, guide=dataclasses.replace(cfg.guide, **g)) if g else cfg
+
+
+# The authors' public release: 1000 DDPM steps, guidance once at n = 50 (Adam, lr 1e-4; grasp
+# stabilisation 100 iterations, feet 50, each contact hand 100), then the (n+1)/N blend.
+PAPER = SamplerConfig(name="paper", steps=1000, eta=1.0, guide_at=50, blend=True, bf16=False,
+                      guide=GuidanceConfig(gs_iters=100, gs_lr=1e-4, ho_iters=100, ho_lr=1e-4, feet_iters=50,
+                                           feet_lr=1e-4, combined=False))
+# Chosen by measurement (docs/SAMPLING.md): 50 respaced steps, a bf16 network, one combined
+# guidance loop at larger rates on vertex subsets.
+FAST = SamplerConfig(name="fast", steps=50, eta=1.0, guide_at=50, blend=True, bf16=True, reguide_last=False,
+                     guide=GuidanceConfig(gs_iters=30, gs_lr=3e-3, ho_iters=30, ho_lr=3e-3, feet_iters=30, feet_lr=3e-3,
+                                          lambda_ho=1.0, smooth_weight=1.0, combined=True))
+SAMPLERS = {"fast": FAST, "paper": PAPER}
+
+
+@dataclass
+class Scene:
+    """One request at 15 Hz in the world: object geometry and poses, body, placement."""
+    geom: ObjectGeometry
+    sdf: SDFGrid
+    obj_rot: torch.Tensor  # (L, 3, 3)
+    obj_transl: torch.Tensor  # (L, 3)
+    body: BodyModel
+    betas: torch.Tensor  # (10,)
+    ident_gender: str  # the gender given to the network
+    start: CanonicalFrame  # the first window's canonical frame (from the placement)
+    hand_ids: dict  # {0: ids, 1: ids} G_HO's vertex subsets of this body
+    frames: int = field(init=False)
+
+    def __post_init__(self):
+        self.frames = int(self.obj_rot.shape[0])
+
+
+@dataclass
+class SampleResult:
+    transl: torch.Tensor  # (C, L, 3) world, smplx convention
+    rotmats: torch.Tensor  # (C, L, 55, 3, 3) (joint 0 in the world)
+    kappa: torch.Tensor  # (C, L, 2, 3)
+    seeds: list
+    timings: dict
+    reports: list = field(default_factory=list)
+
+
+def window_starts(L: int, T: int, overlap: int) -> list[int]:
+    """Window start frames covering L frames with windows of T; consecutive windows share at
+    least ``overlap`` frames (the last is aligned to the end)."""
+    if L <= T:
+        return [0]
+    if not 0 < overlap < T:
+        raise ValueError(f"overlap must be in 1..{T - 1}, got {overlap}")
+    step = T - overlap
+    starts = list(range(0, L - T + 1, step))
+    if starts[-1] != L - T:
+        starts.append(L - T)
+    return starts
+
+
+class Sampler:
+    """Binds a loaded model to a sampler configuration (bf16 copy and scheduler made once)."""
+
+    def __init__(self, model: LoadedModel, cfg: SamplerConfig = FAST):
+        self.model, self.cfg = model, cfg
+        self.net = model.net.eval()
+        self.T = model.net.cfg.frames
+        self.dtype = torch.float32
+        if cfg.bf16:
+            import copy
+
+            self.net = copy.deepcopy(model.net).to(torch.bfloat16).eval()
+            self.dtype = torch.bfloat16
+        self.sched = DDPMScheduler(model.net.cfg.max_steps)
+        self.sched.set_timesteps(min(cfg.steps, self.sched.N))
+        self.stats = model.stats
+        self.basis = model.basis.cpu().numpy()
+
+    # --- conditions of one window for C candidates in their canonical frames ---
+    def conditions(self, scene: Scene, sl: slice, frames: list[CanonicalFrame]):
+        W, bps = [], []
+        c = torch.as_tensor(scene.geom.centroid, dtype=torch.float32)
+        for cf in frames:
+            R = cf.rotations(scene.obj_rot[sl])
+            t = cf.points(scene.obj_transl[sl])
+            W.append(object_condition(R, t, c))
+            bps.append(torch.as_tensor(bps_encode(scene.geom, self.basis, R.numpy(), t.numpy(), workers=1)))
+        W, bps = torch.stack(W).float(), torch.stack(bps).float()
+        ident = identity_condition(scene.betas.numpy(), scene.ident_gender)[None].expand(len(frames), -1)
+        st = self.stats
+        return W, (st.norm_obj(W), st.norm_bps(bps), ident)
+
+    def sample(self, scene: Scene, seeds: list[int], progress=None, cancel: threading.Event | None = None) -> SampleResult:
+        """Sample len(seeds) candidates for the whole scene. ``progress(fraction, stage)``."""
+        cfg, T, L = self.cfg, self.T, scene.frames
+        C = len(seeds)
+        pad = max(0, T - L)  # short requests: hold the last pose to fill one window
+        if pad:
+            scene = dataclasses.replace(scene, obj_rot=torch.cat([scene.obj_rot, scene.obj_rot[-1:].expand(pad, 3, 3)]),
+                                        obj_transl=torch.cat([scene.obj_transl, scene.obj_transl[-1:].expand(pad, 3)]))
+        Lp = scene.frames
+        starts = window_starts(Lp, T, cfg.overlap)
+        gens = [torch.Generator().manual_seed(int(s)) for s in seeds]
+        J0 = scene.body.rest_joints(scene.betas)[0]  # rest pelvis (global orientation turns about it)
+        out_tr = torch.zeros(C, Lp, 3)
+        out_rm = torch.eye(3).repeat(C, Lp, 55, 1, 1)
+        out_kappa = torch.zeros(C, Lp, 2, 3)
+        done_to = 0
+        timings = {"conditions": 0.0, "denoise": 0.0, "guidance": 0.0}
+        reports = []
+        betas = scene.betas[None].expand(C, -1)
+        per_window = len(self.sched.timesteps)
+        total_units = len(starts) * (per_window + (20 if cfg.guidance else 0))
+        unit = [0]
+
+        def tick(k=1, stage="denoising"):
+            unit[0] += k
+            if progress is not None:
+                progress(min(unit[0] / total_units, 1.0), stage)
+
+        for w, s in enumerate(starts):
+            check_cancel(cancel)
+            sl = slice(s, s + T)
+            t0 = time.perf_counter()
+            if w == 0:
+                frames = [scene.start] * C
+            else:
+                with torch.no_grad():
+                    pel = scene.body(out_rm[:, s], betas, out_tr[:, s]).joints[:, 0]
+                frames = [CanonicalFrame.facing(out_rm[b, s, 0], pel[b]) for b in range(C)]
+            W, (obj_n, bps_n, ident) = self.conditions(scene, sl, frames)
+            known = known_x = None
+            n_known = max(0, done_to - s)
+            if n_known > 0:
+                known_x = torch.zeros(C, T, MOTION_DIM)
+                for b, cf in enumerate(frames):
+                    go, tr = cf.body(out_rm[b, s:done_to, 0], out_tr[b, s:done_to], J0)
+                    rm = torch.cat([go[:, None], out_rm[b, s:done_to, 1:]], 1)
+                    with torch.no_grad():
+                        jts = scene.body(rm, scene.betas, tr).joints
+                    kap = jts[:, list(WRISTS)] - W[b, :n_known, None, 0:3]
+                    known_x[b, :n_known] = pack_motion(tr, rm, kap)
+                known = torch.zeros(C, T, dtype=torch.bool)
+                known[:, :n_known] = True
+            timings["conditions"] += time.perf_counter() - t0
+            ctx = GuidanceContext(scene.body, betas, W, scene.sdf, scene.hand_ids,
+                                  scene.body.vertex_set("soles"), known=known, cancel=cancel)
+            x0, rep = self._window(ctx, obj_n, bps_n, ident, gens, known, known_x, timings, tick, cancel)
+            reports.append(rep)
+            u = unpack_motion(x0)
+            for b, cf in enumerate(frames):
+                inv = cf.inverse()
+                go, tr = inv.body(u["rotmats"][b, :, 0], u["transl"][b], J0)
+                new = slice(s + n_known, s + T)
+                out_tr[b, new] = tr[n_known:]
+                out_rm[b, new, 0] = go[n_known:]
+                out_rm[b, new, 1:] = u["rotmats"][b, n_known:, 1:]
+                R = inv.rotations(torch.eye(3))  # kappa is a world offset: rotate it back
+                out_kappa[b, new] = u["kappa"][b, n_known:] @ R.T
+            done_to = s + T
+        keep = slice(0, L)
+        return SampleResult(out_tr[:, keep], out_rm[:, keep], out_kappa[:, keep], list(seeds), timings, reports)
+
+    def _window(self, ctx, obj_n, bps_n, ident, gens, known, known_x, timings, tick, cancel):
+        cfg, st, sched = self.cfg, self.stats, self.sched
+        C, T = obj_n.shape[:2]
+        D = st.motion_mean.shape[0]
+        dt = self.dtype
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            memory = self.net.encode(obj_n.to(dt), bps_n.to(dt), ident.to(dt))
+        x = torch.stack([torch.randn(T, D, generator=g) for g in gens])
+        known_n = st.norm_motion(known_x) if known_x is not None else None
+        km = known[..., None] if known is not None else None
+        guided_n, report = None, {}
+        N = sched.N
+        for n in sched.timesteps.tolist():
+            check_cancel(cancel)
+            nn_ = torch.full((C,), n, dtype=torch.long)
+            if km is not None:  # inpainting: the known frames at this noise level
+                noise = torch.stack([torch.randn(T, D, generator=g) for g in gens])
+                x = torch.where(km, sched.add_noise(known_n, noise, nn_), x)
+            with torch.no_grad():
+                x0 = self.net.denoise(x.to(dt), nn_, memory).float()
+            if km is not None:
+                x0 = torch.where(km, known_n, x0)
+            if cfg.guidance and guided_n is None and n <= cfg.guide_at:
+                timings["denoise"] += time.perf_counter() - t0
+                t1 = time.perf_counter()
+                g, report = guide(st.denorm_motion(x0), ctx, cfg.guide)
+                guided_n = st.norm_motion(g)
+                timings["guidance"] += time.perf_counter() - t1
+                tick(20, "guidance")
+                t0 = time.perf_counter()
+            if guided_n is not None:
+                w = (n + 1) / N if cfg.blend else 0.0
+                x0 = w * x0 + (1 - w) * guided_n
+            prev = sched.previous_timestep(n)
+            if prev < 0:
+                x = x0
+            else:
+                noise = torch.stack([torch.randn(T, D, generator=g) for g in gens])
+                x = self._step(x0, n, prev, x, noise)
+            tick()
+        timings["denoise"] += time.perf_counter() - t0
+        out = st.denorm_motion(x)
+        if cfg.guidance and cfg.reguide_last:
+            t1 = time.perf_counter()
+            out, report2 = guide(out, ctx, cfg.guide)
+            report["last"] = report2
+            timings["guidance"] += time.perf_counter() - t1
+        if known is not None:
+            out = torch.where(known[..., None], known_x, out)
+        return out, report
+
+    def _step(self, x0, n, prev, x_n, noise):
+        """DDIM/DDPM step with per-candidate noise (each candidate's seed its own stream)."""
+        ab_t = float(self.sched.alpha_bar[n])
+        ab_p = float(self.sched.alpha_bar[prev])
+        eps = (x_n - math.sqrt(ab_t) * x0) / math.sqrt(1 - ab_t)
+        var = max(self.cfg.eta**2 * (1 - ab_p) / (1 - ab_t) * (1 - ab_t / ab_p), 0.0)
+        return math.sqrt(ab_p) * x0 + math.sqrt(max(1 - ab_p - var, 0.0)) * eps + math.sqrt(var) * noise
+
+
+# --- ranking candidates ---
+def quick_scores(scene: Scene, res: SampleResult) -> list[dict]:
+    """Cheap plausibility per candidate at 15 Hz from the SDF grid (hand vertices, soles):
+    penetration p95 (mm), support ratio, in-grasp sliding (mm/s), floor depth (mm) and a score
+    (lower is better) used to rank candidates."""
+    body, C = scene.body, res.transl.shape[0]
+    ids = torch.cat([body.vertex_set("left_hand"), body.vertex_set("right_hand"), body.vertex_set("soles")])
+    nl, nr = len(body.vertex_set("left_hand")), len(body.vertex_set("right_hand"))
+    Rt, tt = scene.obj_rot, scene.obj_transl
+    L = res.transl.shape[1]
+    moving = torch.zeros(L, dtype=torch.bool)
+    if L > 1:
+        step = (tt[1:] - tt[:-1]).norm(dim=-1) > 1e-4
+        rot = (torch.einsum("tii->t", Rt[1:] @ Rt[:-1].transpose(1, 2)) - 3).abs() > 1e-5
+        moving[1:] = step | rot
+        moving[:-1] |= moving[1:].clone()
+    need = moving | (tt[:, 2] > tt[:, 2].min() + 0.01)
+    out = []
+    for b in range(C):
+        with torch.no_grad():
+            v = body(res.rotmats[b], scene.betas[None], res.transl[b], vertices=ids).vertices  # (L, n, 3)
+            local = torch.einsum("tji,tkj->tki", Rt, v - tt[:, None])
+            d = scene.sdf.query(local)  # (L, n)
+        hands = [d[:, :nl], d[:, nl:nl + nr]]
+        deepest = torch.stack([(-h.min(1).values).clamp_min(0) for h in hands], 1) * 1000
+        near = torch.stack([h.min(1).values < 0.02 for h in hands], 1)
+        pen = deepest[near] if near.any() else torch.zeros(1)
+        held = torch.stack([h.min(1).values < 0.015 for h in hands], 1).any(1)
+        support = float(held[need].float().mean()) if need.any() else 1.0
+        slide = []
+        for h, (lo, hi) in enumerate(((0, nl), (nl, nl + nr))):
+            loc = local[:, lo:hi]
+            touch = hands[h] < 0.005
+            both = touch[1:] & touch[:-1]
+            if both.any():
+                slide.append((loc[1:] - loc[:-1]).norm(dim=-1)[both])
+        sliding = float(torch.cat(slide).mean() * 1000 * FPS) if slide else 0.0
+        floor = float((-v[:, nl + nr:, 2].min(1).values).clamp_min(0).mean() * 1000)
+        p95 = float(torch.quantile(pen.float(), 0.95))
+        score = p95 + 50.0 * (1 - support) + 0.05 * sliding + floor
+        out.append({"penetration_p95_mm": p95, "support_ratio": support, "sliding_mm_s": sliding,
+                    "floor_mm": floor, "score": score})
+    return out
+
+
