@@ -369,11 +369,16 @@ def _object_geometry(req: GraspRequest) -> ObjectGeometry:
     return g
 
 
-def sampler_config(req: GraspRequest) -> SamplerConfig:
+def sampler_config(req: GraspRequest, model: LoadedModel | None = None) -> SamplerConfig:
+    """The request's sampler: a preset, the model's measured contact threshold, the options."""
     if req.sampler not in SAMPLERS:
         raise RequestError(f"unknown sampler {req.sampler!r}: use one of {', '.join(SAMPLERS)}")
     cfg = SAMPLERS[req.sampler]
-    kw = dict(req.options)
+    kw = {}
+    thr = ((model.config.get("guidance") or {}).get("contact_threshold") if model is not None else None)
+    if thr is not None:
+        kw["guide_contact_threshold"] = float(thr)
+    kw.update(req.options)
     if req.steps is not None:
         if not 1 <= int(req.steps) <= 1000:
             raise RequestError(f"steps must be in 1..1000, got {req.steps}")
@@ -398,7 +403,7 @@ def generate(req: GraspRequest, progress=None, cancel: threading.Event | None = 
     report(0.0, "preparing")
     if not isinstance(req.samples, int) or not 1 <= req.samples <= 64:
         raise RequestError(f"samples must be an integer in 1..64, got {req.samples!r}")
-    cfg = sampler_config(req)
+    sampler_config(req)  # option errors before any work
     frames, R, t = object_track(req)
     g = _object_geometry(req)
     moving = _moving_mask(R, t)
@@ -414,6 +419,7 @@ def generate(req: GraspRequest, progress=None, cancel: threading.Event | None = 
         raise RequestError(f"at most 10 betas, got {len(b)}")
     betas[: len(b)] = b
     model = get_model(req.model)
+    cfg = sampler_config(req, model)
     body = get_body(req.body_model, gender)
     warnings = []
     trained_genders = model.config.get("genders", ["neutral"])

@@ -115,6 +115,26 @@ def _load_ckpt(folder: Path, net, opt) -> int:
     return int(json.loads((folder / "state.json").read_text())["step"])
 
 
+def _contact_stats(ds, out: Path, say) -> dict:
+    """The data's contact statistics guidance uses (see data.dataset.contact_statistics),
+    measured once per run and kept in OUT/contact_stats.safetensors."""
+    from safetensors.torch import load_file, save_file
+
+    from .data.dataset import contact_statistics
+
+    f = out / "contact_stats.safetensors"
+    meta = out / "contact_stats.json"
+    if f.exists() and meta.exists():
+        return {**json.loads(meta.read_text()), **load_file(str(f))}
+    t = time.time()
+    st = contact_statistics(ds)
+    save_file({"hand_contact_rest": st["hand_contact_rest"].contiguous()}, str(f))
+    meta.write_text(json.dumps({k: v for k, v in st.items() if k != "hand_contact_rest"}))
+    say(f"contact statistics ({time.time() - t:.1f} s): wrist contact threshold {st['wrist_threshold'] * 100:.1f} cm "
+        f"(F1 {st['wrist_f1']:.3f}), {st['hand_contact_rest'].shape[1]} contact vertices per hand")
+    return st
+
+
 def train(cfg: TrainConfig, progress=print) -> Path:
     from .body.model import load_body_model
     from .data.dataset import WindowDataset
@@ -158,6 +178,7 @@ def train(cfg: TrainConfig, progress=print) -> Path:
         stats = compute_stats(ds, cfg.stats_windows, cfg.seed)
         say(f"normalisation stats from {min(cfg.stats_windows, len(ds))} windows ({time.time() - t:.1f} s)")
     stats = stats.to(device)
+    contact = _contact_stats(ds, out, say) if rank == 0 else None
     sdf_vals, sdf_lo, sdf_hi = (t.to(device) for t in ds.sdf_bank())
     val_sdf = tuple(t.to(device) for t in val.sdf_bank()) if val else None
 
@@ -238,7 +259,9 @@ def train(cfg: TrainConfig, progress=print) -> Path:
         if rank == 0 and (step % cfg.ckpt_every == 0 or step == cfg.steps):
             _save_ckpt(ck, net, opt, step, {"preset": cfg.preset})
             save_model(out, net, stats, torch.as_tensor(ds.basis),
-                       {"train": cfg.to_dict(), "loss": dataclasses.asdict(cfg.loss), "steps": step})
+                       {"train": cfg.to_dict(), "loss": dataclasses.asdict(cfg.loss), "steps": step,
+                        "genders": contact["genders"], "guidance": {"contact_threshold": contact["wrist_threshold"]}},
+                       extra={"hand_contact_rest": contact["hand_contact_rest"]})
     if log:
         log.close()
     if ws > 1:

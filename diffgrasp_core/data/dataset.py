@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from ..body.model import BodyModel, load_body_model
-from ..geometry import ObjectGeometry, bps_encode, load_object, make_bps_basis
+from ..geometry import ObjectGeometry, bps_encode, grid_sdf, load_object, make_bps_basis
 from ..representation import (WRISTS, CanonicalFrame, identity_condition, object_condition, pack_motion)
 from ..rotations import axis_angle_to_matrix
 from .clips import Clip, DataError, read_dataset, resample_clip
@@ -154,3 +154,73 @@ class WindowDataset(torch.utils.data.Dataset):
             "joints": joints.float(),
             "object_index": torch.tensor(self.object_ids.index(c.object_id)),
         }
+
+
+def contact_statistics(ds: WindowDataset, max_clips: int = 300, every: int = 2, per_hand: int = 256,
+                       touch: float = 0.005, seed: int = 0) -> dict:
+    """What guidance needs to know about the data's grasps, measured on its clips (SDF grids):
+    - ``hand_contact_rest`` (2, per_hand, 3): the hand vertices most often within ``touch`` of
+      the object in contact frames (the paper's v_s), as rest positions relative to each wrist
+      joint (so they map onto any body's hand);
+    - ``wrist_threshold``: the wrist-joint-to-surface distance separating contact from
+      non-contact frames best (max F1 against the contact labels), G_GS's contact test;
+    - ``genders``: the genders the clips hold."""
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(ds.clips), size=min(max_clips, len(ds.clips)), replace=False)
+    body = ds.body
+    vals, los, his = ds.sdf_bank()
+    J0 = body.rest_joints(torch.zeros(body.num_betas))
+    hits = {0: 0, 1: 0}
+    counts = {0: None, 1: None}
+    wd, wc = [], []
+    for ci in pick:
+        c = ds.clips[int(ci)]
+        sl = slice(0, c.frames, every)
+        oi = ds.object_ids.index(c.object_id)
+        rm = axis_angle_to_matrix(torch.as_tensor(c.poses[sl]))
+        betas = torch.as_tensor(c.betas)[None]
+        R, t = torch.as_tensor(c.obj_rot[sl]), torch.as_tensor(c.obj_transl[sl])
+
+        def sdf(p):  # world points (F, K, 3) -> (F, K)
+            local = torch.einsum("fji,fkj->fki", R, p - t[:, None])
+            F, K, _ = local.shape
+            return grid_sdf(vals[oi:oi + 1], los[oi:oi + 1], his[oi:oi + 1], local.reshape(1, -1, 3)).reshape(F, K)
+
+        with torch.no_grad():
+            out = body(rm, betas, torch.as_tensor(c.transl[sl]), vertices="hands")
+            nl = len(body.vertex_set("left_hand"))
+            d = sdf(out.vertices)
+            dw = sdf(out.joints[:, list(WRISTS)])  # (F, 2)
+        con = torch.as_tensor(c.contact[sl])
+        for h, part in ((0, d[:, :nl]), (1, d[:, nl:])):
+            m = con[:, h]
+            if m.any():
+                cnt = (part[m] < touch).float().sum(0)
+                counts[h] = cnt if counts[h] is None else counts[h] + cnt
+                hits[h] += int(m.sum())
+        wd.append(dw.reshape(-1))
+        wc.append(con.reshape(-1))
+    wd, wc = torch.cat(wd).numpy(), torch.cat(wc).numpy().astype(bool)
+    best = (0.0, 0.08)
+    for thr in np.arange(0.01, 0.20, 0.0025):
+        p = wd < thr
+        tp, fp, fn = np.sum(p & wc), np.sum(p & ~wc), np.sum(~p & wc)
+        f1 = 2 * tp / max(2 * tp + fp + fn, 1)
+        if f1 > best[0]:
+            best = (float(f1), float(thr))
+    if counts[0] is None and counts[1] is None:
+        raise DataError("contact statistics: no hand touches an object in the sampled clips")
+    rest, top_rate = [None, None], [None, None]
+    for h, name, wrist in ((0, "left_hand", 20), (1, "right_hand", 21)):
+        if counts[h] is None:
+            continue
+        ids = body.vertex_set(name)
+        rate = counts[h] / max(hits[h], 1)
+        top = torch.argsort(rate, descending=True)[:per_hand]
+        rest[h] = (body.v_template[ids[top]] - J0[wrist]).float()
+        top_rate[h] = float(rate[top[-1]])
+    for h in (0, 1):  # a hand the sample never used: the other hand's set, mirrored (x -> -x at rest)
+        if rest[h] is None:
+            rest[h] = rest[1 - h] * torch.tensor([-1.0, 1.0, 1.0])
+    return {"hand_contact_rest": torch.stack(rest), "wrist_threshold": best[1], "wrist_f1": best[0],
+            "genders": sorted({c.gender for c in ds.clips}), "top_rate": top_rate}

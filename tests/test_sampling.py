@@ -1,0 +1,312 @@
+"""Guidance terms, the guided sampler (windows, inpainting, candidates), the public API and CLI."""
+import json
+import math
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from diffgrasp_core import api
+from diffgrasp_core.api import GraspRequest, RequestError, generate, interpolate_poses, object_track
+from diffgrasp_core.data.fixture import write_fixture_dataset
+from diffgrasp_core.geometry import object_from_arrays
+from diffgrasp_core.guidance import (FEET_DIMS, GS_DIMS, Cancelled, GuidanceConfig, GuidanceContext, guide,
+                                     segment_starts)
+from diffgrasp_core.representation import KAPPA, object_condition, pack_motion
+from diffgrasp_core.rotations import axis_angle_to_matrix, rotation_about
+from diffgrasp_core.sampling import FAST, Sampler, window_starts
+from diffgrasp_core.train import TrainConfig, train
+
+from .conftest import REPO
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    root = write_fixture_dataset(tmp_path_factory.mktemp("fx"), n_clips=4, frames=48)
+    out = root / "model"
+    train(TrainConfig(data=str(root), out=str(out), preset="tiny", steps=20, batch=4, workers=0, log_every=10,
+                      ckpt_every=100, val_every=1000, stats_windows=20, stride=6), progress=lambda *a: None)
+    return out
+
+
+@pytest.fixture(scope="module")
+def box():
+    import trimesh
+
+    m = trimesh.creation.box((0.07, 0.07, 0.12))
+    return np.asarray(m.vertices), np.asarray(m.faces)
+
+
+def lift_keys(fps=15.0, seconds=3.0):
+    n = int(round(seconds * fps))
+    return [{"frame": 0, "location": [0.1, -0.45, 0.8], "rotation_quaternion": [1, 0, 0, 0]},
+            {"frame": n // 4, "location": [0.1, -0.45, 0.8], "rotation_quaternion": [1, 0, 0, 0]},
+            {"frame": n, "location": [0.0, -0.35, 1.15], "rotation_quaternion": [0.95, 0.31, 0, 0]}]
+
+
+def request(tiny_model, box, **kw):
+    base = dict(fps=15.0, keyframes=lift_keys(), vertices=box[0], faces=box[1], model=str(tiny_model))
+    base.update(kw)
+    return GraspRequest(**base)
+
+
+# --- pieces ---
+def test_window_starts_cover_the_clip_with_overlap():
+    assert window_starts(20, 30, 10) == [0]
+    for L in (30, 31, 49, 50, 51, 150, 900):
+        s = window_starts(L, 30, 10)
+        assert s[0] == 0 and s[-1] == L - 30
+        assert all(0 < b - a <= 20 for a, b in zip(s, s[1:]))  # every pair overlaps by >= 10 frames
+
+
+def test_segment_starts():
+    c = torch.tensor([0, 1, 1, 0, 1, 1, 1, 0], dtype=torch.bool)
+    got = segment_starts(torch.stack([c, ~c], -1)[None])[0]
+    assert got[:, 0].tolist() == [-1, 1, 1, -1, 4, 4, 4, -1]
+    assert got[:, 1].tolist() == [0, -1, -1, 3, -1, -1, -1, 7]
+
+
+def _context(body, T=12, B=1, lift=0.0):
+    import trimesh
+
+    m = trimesh.creation.box((0.06, 0.06, 0.1))
+    g = object_from_arrays(m.vertices, m.faces)
+    R = torch.as_tensor(np.stack([rotation_about([0, 0, 1], 0.1 * t) for t in range(T)]), dtype=torch.float32)
+    tr = torch.tensor([[0.0, -0.4, 0.9 + 0.02 * t] for t in range(T)])
+    W = object_condition(R, tr, torch.as_tensor(g.centroid, dtype=torch.float32))[None].expand(B, -1, -1)
+    ctx = GuidanceContext(body, torch.zeros(B, 10), W.contiguous(), g.sdf_grid(32),
+                          {0: body.vertex_set("left_hand")[::8], 1: body.vertex_set("right_hand")[::8]},
+                          body.vertex_set("soles"))
+    from diffgrasp_core.data.ik import initial_stance
+
+    transl, joints, _ = initial_stance(body, torch.zeros(1, 10))
+    rm = torch.eye(3).repeat(T, 55, 1, 1)
+    rm[:, 0] = axis_angle_to_matrix(torch.tensor([math.pi / 2, 0, 0]))
+    tr_b = transl.expand(T, 3).clone()
+    tr_b[:, 2] -= lift
+    kappa = torch.zeros(T, 2, 3)
+    kappa[:, 1] = torch.tensor([0.05, 0.0, 0.0])  # the right wrist predicted 5 cm beside the centroid
+    x0 = pack_motion(tr_b, rm, kappa)[None].expand(B, -1, -1).contiguous()
+    return ctx, x0
+
+
+def test_feet_guidance_lifts_a_sunken_body_and_touches_only_translation():
+    from diffgrasp_core.body.model import load_body_model
+
+    body = load_body_model()
+    ctx, x0 = _context(body, lift=0.03)
+    cfg = GuidanceConfig(use_gs=False, use_ho=False, feet_iters=60, feet_lr=2e-3)
+    x, rep = guide(x0, ctx, cfg)
+    before, after = rep["feet"]
+    assert after < 0.2 * before
+    changed = (x - x0).abs().amax((0, 1)) > 0
+    assert set(torch.nonzero(changed)[:, 0].tolist()) <= set(FEET_DIMS)
+
+
+def test_grasp_stabilisation_keeps_the_wrist_fixed_on_the_object():
+    from diffgrasp_core.body.model import load_body_model
+
+    body = load_body_model()
+    ctx, x0 = _context(body, T=12)
+    known = torch.zeros(1, 12, dtype=torch.bool)
+    known[:, :3] = True
+    ctx.known = known
+    cfg = GuidanceConfig(use_ho=False, use_feet=False, gs_iters=80, gs_lr=5e-3, contact_threshold=0.2)
+    x, rep = guide(x0, ctx, cfg)
+    assert rep["gs"][1] < 0.5 * rep["gs"][0]
+    changed = torch.nonzero((x - x0).abs().amax((0, 1)) > 0)[:, 0].tolist()
+    assert set(changed) <= set(GS_DIMS)
+    assert torch.equal(x[:, :3], x0[:, :3])  # imposed frames never change
+    # the predicted wrist (O + kappa) moves with the object: its object-frame position drifts less
+    from diffgrasp_core.representation import split_object_condition, unpack_motion
+
+    o = split_object_condition(ctx.obj)
+
+    def drift(y):
+        w = ctx.obj[..., None, 0:3] + unpack_motion(y)["kappa"]
+        loc = torch.einsum("btji,btkj->btki", o["rotmats"], w - o["transl"][:, :, None])[0, :, 1]
+        return float((loc - loc[0]).norm(dim=-1).max())
+
+    assert drift(x) < 0.5 * drift(x0)
+    assert KAPPA.start in changed
+
+
+def test_guidance_honours_cancel():
+    from diffgrasp_core.body.model import load_body_model
+
+    body = load_body_model()
+    ctx, x0 = _context(body)
+    ctx.cancel = threading.Event()
+    ctx.cancel.set()
+    with pytest.raises(Cancelled):
+        guide(x0, ctx, GuidanceConfig(use_ho=False, contact_threshold=0.2))
+
+
+def test_interpolate_poses_slerp_and_lerp():
+    R = np.stack([np.eye(3), rotation_about([0, 0, 1], 1.0)])
+    t = np.array([[0, 0, 0], [1, 2, 3.0]])
+    Ri, ti = interpolate_poses(R, t, np.array([0.0, 1.0]), np.array([0.0, 0.25, 1.0, 2.0]))
+    assert np.allclose(ti[1], [0.25, 0.5, 0.75]) and np.allclose(ti[3], t[1])  # clamped at the end
+    assert np.allclose(Ri[1], rotation_about([0, 0, 1], 0.25), atol=1e-6)
+
+
+# --- requests ---
+@pytest.mark.parametrize("fps", [24.0, 25.0, 29.97, 60.0])
+def test_object_track_has_a_pose_for_every_input_frame(fps):
+    req = GraspRequest(fps=fps, keyframes=lift_keys(fps, 2.0))
+    frames, R, t = object_track(req)
+    assert frames[0] == 0 and frames[-1] == int(round(2.0 * fps)) and len(frames) == frames[-1] + 1
+    assert np.allclose(t[0], [0.1, -0.45, 0.8]) and np.allclose(t[-1], [0.0, -0.35, 1.15])
+
+
+BAD = [
+    (dict(keyframes=[{"frame": 0, "location": [0, 0, 1], "rotation_quaternion": [1, 0, 0, 0]}]), "at least two keyframes"),
+    (dict(keyframes=[{"frame": 5, "location": [0, 0, 1], "rotation_quaternion": [1, 0, 0, 0]},
+                     {"frame": 5, "location": [0, 0, 1.2], "rotation_quaternion": [1, 0, 0, 0]}]), "must increase"),
+    (dict(keyframes=[{"frame": 0, "location": [0, float("nan"), 1], "rotation_quaternion": [1, 0, 0, 0]},
+                     {"frame": 5, "location": [0, 0, 1.2], "rotation_quaternion": [1, 0, 0, 0]}]), "NaN"),
+    (dict(keyframes=None, matrices=np.tile(np.diag([2.0, 2, 2, 1]), (5, 1, 1))), "not a rigid pose"),
+    (dict(keyframes=None, matrices=np.tile(np.diag([0.0, 0, 0, 1]), (5, 1, 1))), "degenerate"),
+    (dict(keyframes=[{"frame": 0, "location": [0, -0.4, 0.8], "rotation_quaternion": [1, 0, 0, 0]},
+                     {"frame": 30, "location": [0, -0.4, 0.8], "rotation_quaternion": [1, 0, 0, 0]}]), "never moves"),
+    (dict(start=(3.0, 3.0, 0.0)), "farther than any reach"),
+    (dict(sampler="slow"), "unknown sampler"),
+    (dict(options={"no_such_option": 1}), "unknown sampler option"),
+    (dict(gender="robot"), "unknown gender"),
+    (dict(fps=-1.0), "fps must be"),
+]
+
+
+@pytest.mark.parametrize("change,message", BAD)
+def test_bad_requests_fail_clearly(tiny_model, box, change, message):
+    with pytest.raises(RequestError, match=message):
+        generate(request(tiny_model, box, **change))
+
+
+def test_object_scale_errors_name_the_scale(tiny_model, box):
+    with pytest.raises(RequestError, match="centimetres"):
+        generate(request(tiny_model, box, vertices=box[0] * 100))
+    with pytest.raises(RequestError, match="mm across"):
+        generate(request(tiny_model, box, vertices=box[0] * 0.01))
+    with pytest.raises(RequestError, match="model folder"):
+        generate(request(tiny_model, box, model=str(REPO / "no_such_model")))
+
+
+# --- generation ---
+def test_generate_long_clip_with_candidates(tiny_model, box):
+    seen = []
+    req = request(tiny_model, box, fps=24.0, keyframes=lift_keys(24.0, 6.0), samples=2, seed=3)
+    m = generate(req, progress=lambda f, s: seen.append((f, s)))
+    n = int(round(6.0 * 24)) + 1
+    assert m.trans.shape == (n, 3) and m.poses.shape == (n, 165) and m.contact.shape == (n, 2)
+    assert m.object_poses.shape == (n, 4, 4) and m.fps == 24.0 and np.isfinite(m.poses).all()
+    assert len(m.alternatives) == 1 and m.score["score"] <= m.alternatives[0].score["score"]
+    assert {m.seed, m.alternatives[0].seed} == {3, 4}
+    fr = [f for f, _ in seen]
+    assert fr == sorted(fr) and fr[-1] == 1.0 and {"denoising", "guidance", "metrics"} <= {s for _, s in seen}
+    for k in ("support_ratio", "hand_penetration_p95_mm", "in_grasp_sliding_mm_s", "foot_skating"):
+        assert k in m.metrics and np.isfinite(m.metrics[k])
+    # the same request gives the same motion
+    m2 = generate(request(tiny_model, box, fps=24.0, keyframes=lift_keys(24.0, 6.0), samples=1, seed=m.seed))
+    m3 = generate(request(tiny_model, box, fps=24.0, keyframes=lift_keys(24.0, 6.0), samples=1, seed=m.seed))
+    assert np.array_equal(m3.poses, m2.poses)
+
+
+def test_inpainting_imposes_the_overlap(tiny_model, box):
+    """Window k's first frames are exactly the previous window's (no seam by construction)."""
+    req = request(tiny_model, box, keyframes=lift_keys(15.0, 4.0))
+    calls = []
+    orig = Sampler._window
+
+    def spy(self, ctx, obj_n, bps_n, ident, gens, known, known_x, *a):
+        out, rep = orig(self, ctx, obj_n, bps_n, ident, gens, known, known_x, *a)
+        calls.append((known, known_x, out))
+        return out, rep
+
+    Sampler._window = spy
+    try:
+        generate(req)
+    finally:
+        Sampler._window = orig
+    assert len(calls) >= 3 and calls[0][0] is None
+    for known, known_x, out in calls[1:]:
+        n = int(known[0].sum())
+        assert n >= FAST.overlap and torch.allclose(out[:, :n], known_x[:, :n])
+
+
+def test_cancel_stops_generation(tiny_model, box):
+    ev = threading.Event()
+
+    def progress(f, stage):
+        if stage == "denoising" and f > 0.1:
+            ev.set()
+
+    with pytest.raises(Cancelled):
+        generate(request(tiny_model, box), progress=progress, cancel=ev)
+
+
+def test_placement_pins_the_start(tiny_model, box):
+    x, y, heading = 0.3, -0.2, -1.2
+    req = request(tiny_model, box, start=(x, y, heading))
+    req.keyframes = [dict(k, location=[k["location"][0] + 0.2, k["location"][1] + 0.3, k["location"][2]])
+                     for k in req.keyframes]
+    m = generate(req)
+    from diffgrasp_core.body.model import load_body_model
+
+    body = load_body_model()
+    J0 = body.rest_joints(torch.zeros(10))[0]
+    # the body's orientation rotates about its rest pelvis: the canonical mapping keeps it there
+    R0 = axis_angle_to_matrix(torch.as_tensor(m.poses[0, :3], dtype=torch.float32))
+    fwd = R0[:, 2]
+    assert np.isfinite(m.trans).all()
+    assert abs(math.remainder(math.atan2(float(fwd[1]), float(fwd[0])) - heading, 2 * math.pi)) < 1.2  # untrained: roughly
+    pelvis = m.trans[0] + J0.numpy()
+    assert np.linalg.norm(pelvis[:2] - [x, y]) < 0.6
+
+
+def test_choose_placement_faces_the_object():
+    R = np.tile(np.eye(3), (20, 1, 1))
+    t = np.array([[1.0, 2.0, 0.8 + (0.01 * max(0, i - 5))] for i in range(20)])
+    x, y, h = api.choose_placement(R, t, np.zeros(3))
+    d = np.array([1.0, 2.0]) - [x, y]
+    assert abs(np.linalg.norm(d) - api.STAND_OFF) < 1e-6
+    assert abs(math.remainder(math.atan2(d[1], d[0]) - h, 2 * math.pi)) < 1e-6
+
+
+# --- CLI ---
+def _cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "diffgrasp_core", *args], capture_output=True, text=True, cwd=cwd)
+
+
+def test_cli_generate_and_evaluate(tiny_model, box, tmp_path):
+    import trimesh
+
+    trimesh.Trimesh(box[0], box[1]).export(tmp_path / "box.obj")
+    (tmp_path / "motion.json").write_text(json.dumps({"fps": 30, "keyframes": lift_keys(30.0, 2.5)}))
+    out = tmp_path / "res" / "out.npz"
+    r = _cli("generate", "--object", str(tmp_path / "box.obj"), "--motion", str(tmp_path / "motion.json"),
+             "--out", str(out), "--model", str(tiny_model), "--samples", "2", "--steps", "10", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert out.is_file() and (tmp_path / "res" / "out_1.npz").is_file()
+    with np.load(out) as z:
+        assert z["poses"].shape == (76, 165) and z["trans"].shape == (76, 3) and float(z["mocap_frame_rate"]) == 30
+        assert z["contact"].shape == (76, 2) and z["betas"].shape == (10,) and str(z["gender"]) == "neutral"
+    r = _cli("evaluate", str(out), "--object", str(tmp_path / "box.obj"), "--motion", str(tmp_path / "motion.json"), "--json")
+    assert r.returncode == 0, r.stderr
+    assert 0 <= json.loads(r.stdout)["support_ratio"] <= 1
+    # bad input: one line on stderr, exit 2, no file written
+    (tmp_path / "bad.json").write_text(json.dumps({"fps": 30, "keyframes": lift_keys(30.0, 2.5)[:1]}))
+    bad = tmp_path / "bad.npz"
+    r = _cli("generate", "--object", str(tmp_path / "box.obj"), "--motion", str(tmp_path / "bad.json"),
+             "--out", str(bad), "--model", str(tiny_model), "--quiet")
+    assert r.returncode == 2 and "at least two keyframes" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not bad.exists() and not list(tmp_path.glob(".bad*"))
+    (tmp_path / "empty.obj").write_text("# nothing\n")
+    r = _cli("generate", "--object", str(tmp_path / "empty.obj"), "--motion", str(tmp_path / "motion.json"),
+             "--out", str(bad), "--model", str(tiny_model), "--quiet")
+    assert r.returncode == 2 and "error:" in r.stderr and not bad.exists()
+    r = _cli("generate", "--bogus")
+    assert r.returncode == 2 and "unrecognized arguments" in r.stderr or "required" in r.stderr
