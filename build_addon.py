@@ -1,8 +1,11 @@
-"""Build the installable Blender extension zip: python build_addon.py [--out dist]
+"""Build the installable Blender extension zip: python build_addon.py [--out dist] [--wheels DIR]
 
-Stages blender_addon/ into build/extension/ (never edits committed files) and runs Blender's own
-extension builder (bl_pkg/cli/blender_ext.py, shipped with the bpy wheel; no blender binary
-needed). The core and the bundled models join the zip with the add-on issue."""
+Stages blender_addon/, the core package (diffgrasp_core/) and the bundled models (models/) into
+build/extension/ (never edits committed files), then runs Blender's own extension builder: a
+``blender`` binary if one is on PATH, else bl_pkg/cli/blender_ext.py from the installed bpy wheel.
+``--wheels DIR`` bundles the platform wheels found there (torch etc., for offline studios) and
+builds one zip per platform (``--split-platforms``). The zip is validated; its path is the last
+line printed."""
 from __future__ import annotations
 
 import argparse
@@ -26,27 +29,66 @@ def find_blender_ext() -> Path:
     return hits[-1]
 
 
-def stage(build_dir: Path) -> Path:
+IGNORE = shutil.ignore_patterns("__pycache__", "*.pyc", "README.md", "*.tmp*")
+
+
+def stage(build_dir: Path, wheels: Path | None = None) -> Path:
     src = build_dir / "extension"
     if src.exists():
         shutil.rmtree(src)
-    shutil.copytree(ROOT / "blender_addon", src, ignore=shutil.ignore_patterns("__pycache__", "*.pyc", "README.md"))
+    shutil.copytree(ROOT / "blender_addon", src, ignore=IGNORE)
+    shutil.copytree(ROOT / "diffgrasp_core", src / "diffgrasp_core", ignore=IGNORE)
+    shutil.copytree(ROOT / "models", src / "models", ignore=shutil.ignore_patterns("__pycache__", "*.tmp*"))
+    if wheels is not None:
+        found = sorted(Path(wheels).glob("*.whl"))
+        if not found:
+            raise SystemExit(f"error: no .whl files in {wheels}")
+        (src / "wheels").mkdir()
+        for w in found:
+            shutil.copy2(w, src / "wheels" / w.name)
+        man = (src / "blender_manifest.toml").read_text()
+        listed = ", ".join(f'"./wheels/{w.name}"' for w in found)
+        man = man.replace("[permissions]", f"wheels = [{listed}]\n\n[permissions]")
+        (src / "blender_manifest.toml").write_text(man)
     return src
+
+
+def builder_command() -> list[str]:
+    blender = shutil.which("blender")
+    if blender:
+        out = subprocess.run([blender, "--version"], capture_output=True, text=True)
+        first = (out.stdout.split() + ["", "0"])[1]
+        try:
+            if tuple(int(x) for x in first.split(".")[:2]) >= (4, 2):
+                return [blender, "--command", "extension"]
+        except ValueError:
+            pass
+    return [sys.executable, str(find_blender_ext())]
 
 
 def main(argv=None) -> Path:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", default=str(ROOT / "dist"))
     ap.add_argument("--build-dir", default=str(ROOT / "build"))
+    ap.add_argument("--wheels", default=None, help="folder of platform wheels to bundle (one zip per platform)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    src = stage(Path(args.build_dir))
-    subprocess.run([sys.executable, str(find_blender_ext()), "build", "--source-dir", str(src),
-                    "--output-dir", str(out)], check=True)
+    src = stage(Path(args.build_dir), Path(args.wheels) if args.wheels else None)
+    cmd = builder_command()
+    before = set(out.glob("diffgrasp-*.zip"))
+    build = [*cmd, "build", "--source-dir", str(src), "--output-dir", str(out)]
+    if args.wheels:
+        build.append("--split-platforms")
+    subprocess.run(build, check=True)
     zips = sorted(out.glob("diffgrasp-*.zip"), key=lambda p: p.stat().st_mtime)
-    print(f"built {zips[-1]}")
-    return zips[-1]
+    new = [z for z in zips if z not in before] or zips[-1:]
+    for z in new:
+        subprocess.run([*cmd, "validate", str(z)], check=True)
+    for z in new[:-1]:
+        print(f"built {z}")
+    print(f"built {new[-1]}")
+    return new[-1]
 
 
 if __name__ == "__main__":

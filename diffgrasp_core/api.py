@@ -69,6 +69,7 @@ class GraspRequest:
     guidance: bool = True
     samples: int = 1
     seed: int = 0
+    name: str = "object"  # for messages
     options: dict = field(default_factory=dict)  # further SamplerConfig fields (guide_* for guidance)
 
 
@@ -354,7 +355,7 @@ def _object_geometry(req: GraspRequest) -> ObjectGeometry:
         elif req.mesh_path is not None:
             g = load_object(req.mesh_path)
         elif req.vertices is not None and req.faces is not None:
-            g = object_from_arrays(req.vertices, req.faces)
+            g = object_from_arrays(req.vertices, req.faces, name=req.name)
         else:
             raise RequestError("no object mesh given (mesh, mesh_path or vertices + faces)")
     except GeometryError as e:
@@ -451,7 +452,8 @@ def generate(req: GraspRequest, progress=None, cancel: threading.Event | None = 
     dist = np.linalg.norm(c[:, :2] - [x, y], axis=1)
     far = float(dist[mv15].max()) if mv15.any() else float(dist.max())
     if far > REACH:
-        hint = ("pin a start near the object's path with --start X,Y,HEADING" if req.start is not None else
+        hint = ("pin a start near the object's path (--start X,Y,HEADING; in Blender, a Start Empty)"
+                if req.start is not None else
                 "the body does not walk: keep the moving object within about a metre of one standing place, "
                 "or split the clip")
         raise RequestError(f"the object moves {far:.2f} m from the body's start (pelvis at {x:.2f}, {y:.2f}), farther "

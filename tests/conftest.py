@@ -27,3 +27,16 @@ def body_data():
     from diffgrasp_core.body.model import read_model_file
 
     return read_model_file(FREE_BODY)
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory):
+    """A tiny network trained for a few steps on the fixture data (mechanics, not quality)."""
+    from diffgrasp_core.data.fixture import write_fixture_dataset
+    from diffgrasp_core.train import TrainConfig, train
+
+    root = write_fixture_dataset(tmp_path_factory.mktemp("fx"), n_clips=4, frames=48)
+    out = root / "model"
+    train(TrainConfig(data=str(root), out=str(out), preset="tiny", steps=20, batch=4, workers=0, log_every=10,
+                      ckpt_every=100, val_every=1000, stats_windows=20, stride=6), progress=lambda *a: None)
+    return out

@@ -11,25 +11,14 @@ import torch
 
 from diffgrasp_core import api
 from diffgrasp_core.api import GraspRequest, RequestError, generate, interpolate_poses, object_track
-from diffgrasp_core.data.fixture import write_fixture_dataset
 from diffgrasp_core.geometry import object_from_arrays
 from diffgrasp_core.guidance import (FEET_DIMS, GS_DIMS, Cancelled, GuidanceConfig, GuidanceContext, guide,
                                      segment_starts)
 from diffgrasp_core.representation import KAPPA, object_condition, pack_motion
 from diffgrasp_core.rotations import axis_angle_to_matrix, rotation_about
 from diffgrasp_core.sampling import FAST, Sampler, window_starts
-from diffgrasp_core.train import TrainConfig, train
 
 from .conftest import REPO
-
-
-@pytest.fixture(scope="module")
-def tiny_model(tmp_path_factory):
-    root = write_fixture_dataset(tmp_path_factory.mktemp("fx"), n_clips=4, frames=48)
-    out = root / "model"
-    train(TrainConfig(data=str(root), out=str(out), preset="tiny", steps=20, batch=4, workers=0, log_every=10,
-                      ckpt_every=100, val_every=1000, stats_windows=20, stride=6), progress=lambda *a: None)
-    return out
 
 
 @pytest.fixture(scope="module")

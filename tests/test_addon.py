@@ -1,0 +1,77 @@
+"""The Blender add-on end to end in bpy (a subprocess per run, user folders in a temp dir):
+install the built extension, generate on keyframed / parented / constrained objects at 24, 30
+and 29.97 fps, check the character, the keys, the user's data, skinning against the core, bad
+inputs and replace mode (tests/blender_checks.py does the Blender side)."""
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from diffgrasp_core.body import smplx_format as fmt
+
+from .conftest import REPO
+
+
+@pytest.fixture(scope="module")
+def checks(tiny_model, tmp_path_factory):
+    pytest.importorskip("bpy")
+    tmp = tmp_path_factory.mktemp("blender")
+    sys.path.insert(0, str(REPO))
+    import build_addon
+
+    zip_path = build_addon.main(["--out", str(tmp / "dist"), "--build-dir", str(tmp / "build")])
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp / "user"), TMPDIR=str(tmp))
+    out = tmp / "checks.json"
+    r = subprocess.run([sys.executable, str(REPO / "tests" / "blender_checks.py"), str(zip_path), str(tiny_model),
+                        str(out)], env=env, capture_output=True, text=True, timeout=1200)
+    assert r.returncode == 0 and "DONE" in r.stdout, r.stdout[-3000:] + r.stderr[-3000:]
+    return json.loads(out.read_text())
+
+
+def test_character_bones_keys_and_collection(checks):
+    for label in ("plain24", "parent30", "constraint2997", "centimetres"):
+        run = checks["runs"][label]
+        assert run["result"] == ["FINISHED"], label
+        assert sorted(run["bones"]) == sorted(fmt.JOINT_NAMES)
+        assert run["fcurves"] == 55 * 4 + 3 + 2  # rotations, root location, two contact properties
+        assert run["vertex_groups"] == 55 and run["contact_props"] and run["collection"] == ["DiffGrasp"]
+    assert checks["runs"]["plain24"]["keys_per_fcurve"] == [48]
+    assert checks["runs"]["plain24"]["key_frames"] == list(range(1, 49))  # a key on every frame of the range
+    assert checks["runs"]["parent30"]["keys_per_fcurve"] == [60]
+
+
+def test_users_data_unchanged_and_fps(checks):
+    p = checks["runs"]["plain24"]
+    assert p["user_keys_unchanged"] and p["track_fps"] == 24.0
+    assert abs(checks["runs"]["constraint_fps"] - 30 / 1.001) < 1e-5  # fps_base counts (29.97; float32 in Blender)
+    # parents and constraints: the evaluated world pose is what the core sees
+    assert checks["runs"]["parent_track_z"] == pytest.approx([0.84, 1.14], abs=1e-5)
+    assert checks["runs"]["constraint_track_z"] == pytest.approx([0.84, 1.10], abs=1e-5)
+    assert checks["undo_flag"]  # the whole result is one undo step (undo itself needs a window)
+
+
+def test_blender_skinning_equals_the_core(checks):
+    """The evaluated character mesh in Blender = the core's skinning of the exported motion: this
+    catches axis, unit, rest-pose and frame mistakes."""
+    assert checks["runs"]["plain24"]["skin_max_err_m"] < 1e-3
+    cm = checks["runs"]["centimetres"]
+    assert cm["skin_max_err_m"] < 1e-3 and cm["rig_scale"] == pytest.approx([100.0] * 3)
+    assert cm["object_z_m"] == pytest.approx(0.84, abs=1e-4)  # read in metres from a centimetre scene
+
+
+def test_replace_and_add(checks):
+    assert checks["runs"]["replace"]["armatures_after_replace"] == 1
+    assert checks["runs"]["add"]["armatures_after_add"] == 2 and checks["runs"]["add"]["meshes"] == 2
+
+
+@pytest.mark.parametrize("label,text", [
+    ("no_object", "no object chosen"), ("empty", "is an empty"), ("not_moving", "never moves"),
+    ("short_range", "shorter than two frames"), ("far_with_start", "farther than any reach"),
+    ("huge", "m across"), ("negative_scale", "negative or zero scale"), ("animated_scale", "changes scale"),
+    ("no_faces", "has no faces"), ("smplx_without_folder", "no SMPL-X folder"),
+])
+def test_bad_input_reports_and_changes_nothing(checks, label, text):
+    b = checks["bad"][label]
+    assert text in b.get("error", "") and b["added"] == 0
