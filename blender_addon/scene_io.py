@@ -65,7 +65,7 @@ def read_object(context, ob, frame_start: int, frame_end: int) -> dict:
         raise SceneError(f"the frame range {frame_start}-{frame_end} is shorter than two frames")
     scene = context.scene
     keep = scene.frame_current, scene.frame_subframe
-    mats, scales = [], []
+    mats = []
     try:
         for f in range(frame_start, frame_end + 1):
             scene.frame_set(f)
