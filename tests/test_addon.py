@@ -75,3 +75,48 @@ def test_replace_and_add(checks):
 def test_bad_input_reports_and_changes_nothing(checks, label, text):
     b = checks["bad"][label]
     assert text in b.get("error", "") and b["added"] == 0
+
+
+def test_batch_script_end_to_end(tiny_model, tmp_path):
+    """blender_addon/batch.py with bpy as a module: scene in, result .blend + a Cycles frame out."""
+    pytest.importorskip("bpy")
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"), TMPDIR=str(tmp_path))
+    make = tmp_path / "make.py"
+    make.write_text(
+        "import bpy, sys\n"
+        "bpy.ops.wm.read_homefile(use_empty=True)\n"
+        "s = bpy.context.scene\n"
+        "s.render.fps = 30\n"
+        "s.render.resolution_x, s.render.resolution_y = 160, 120\n"
+        "bpy.ops.mesh.primitive_cube_add(size=0.08, location=(0.12, -0.45, 0.84))\n"
+        "ob = bpy.context.active_object\n"
+        "ob.name = 'Mug'\n"
+        "for f, z in ((1, 0.84), (10, 0.84), (30, 1.1)):\n"
+        "    ob.location.z = z\n"
+        "    ob.keyframe_insert('location', frame=f)\n"
+        "bpy.ops.wm.save_as_mainfile(filepath=sys.argv[-1])\n")
+    scene = tmp_path / "scene.blend"
+    subprocess.run([sys.executable, str(make), str(scene)], env=env, check=True, capture_output=True, timeout=300)
+    before = scene.read_bytes()
+    out, frames = tmp_path / "result.blend", tmp_path / "frames"
+    r = subprocess.run([sys.executable, str(REPO / "blender_addon" / "batch.py"), str(scene), "--object", "Mug",
+                        "--out", str(out), "--render", str(frames), "--samples", "4", "--every", "100",
+                        "--model", str(tiny_model)], env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert out.is_file() and scene.read_bytes() == before  # the input is never overwritten
+    pngs = sorted(frames.glob("*.png"))
+    assert len(pngs) == 1
+    check = tmp_path / "check.py"
+    check.write_text(
+        "import bpy, sys, numpy as np\n"
+        "img = bpy.data.images.load(sys.argv[-1])\n"
+        "px = np.array(img.pixels[:]).reshape(-1, 4)\n"
+        "print('LIT', float((px[:, :3].max(1) > 0.2).mean()))\n")
+    r2 = subprocess.run([sys.executable, str(check), str(pngs[0])], env=env, capture_output=True, text=True, timeout=300)
+    lit = float(r2.stdout.split("LIT")[-1])
+    assert lit > 0.01  # the character (and object) cover part of the frame on the dark background
+    # failure: a missing object -> exit 1, a reason, no output
+    r3 = subprocess.run([sys.executable, str(REPO / "blender_addon" / "batch.py"), str(scene), "--object", "Nope",
+                         "--out", str(tmp_path / "x.blend"), "--model", str(tiny_model)], env=env,
+                        capture_output=True, text=True, timeout=300)
+    assert r3.returncode == 1 and "no object named 'Nope'" in r3.stderr and not (tmp_path / "x.blend").exists()

@@ -1,0 +1,146 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Headless batch generation.
+
+  blender --background scene.blend --python blender_addon/batch.py -- --object Mug --out result.blend \\
+      [--render DIR --engine CYCLES --samples 16] [--seed 0 --candidates 1 --quality FAST]
+  python blender_addon/batch.py scene.blend --object Mug --out result.blend ...   (bpy as a module)
+
+Loads the scene (if not already loaded by blender), enables the DiffGrasp add-on (the installed
+extension, else this folder), runs Generate Grasp on the object, saves the result to --out
+(never over the input file) and optionally renders the frame range to PNGs. Exit status 1 on
+failure, with the reason on stderr."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from pathlib import Path
+
+
+def parse(argv: list[str]) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="batch.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("blend", nargs="?", default=None, help="scene to load (bpy module use; blender loads it itself)")
+    ap.add_argument("--object", required=True, help="name of the animated object to grasp")
+    ap.add_argument("--out", required=True, help="where to save the resulting .blend")
+    ap.add_argument("--frame-start", type=int, default=-1)
+    ap.add_argument("--frame-end", type=int, default=-1)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--candidates", type=int, default=1)
+    ap.add_argument("--quality", choices=["FAST", "PAPER"], default="FAST")
+    ap.add_argument("--start-empty", default="", help="an Empty pinning the body's start")
+    ap.add_argument("--model", default="", help="model folder (default: the bundled model)")
+    ap.add_argument("--export-npz", default="", help="also write the motion as an SMPL-X .npz")
+    ap.add_argument("--render", default=None, help="render the frame range to PNGs in this folder")
+    ap.add_argument("--engine", default="CYCLES", help="CYCLES, EEVEE or WORKBENCH")
+    ap.add_argument("--samples", type=int, default=16, help="Cycles samples")
+    ap.add_argument("--every", type=int, default=1, help="render every n-th frame")
+    return ap.parse_args(argv)
+
+
+def enable_addon():
+    import addon_utils
+    import bpy
+
+    for mod in ("bl_ext.user_default.diffgrasp", "diffgrasp"):
+        try:
+            addon_utils.enable(mod, default_set=True, handle_error=lambda e: None)
+        except Exception:  # noqa: BLE001 - try the next way
+            pass
+        if hasattr(bpy.ops.diffgrasp, "generate_grasp") and hasattr(bpy.types.Scene, "diffgrasp"):
+            return
+    here = Path(__file__).resolve().parent
+    sys.path.insert(0, str(here.parent))
+    pkg = importlib.import_module(here.name)
+    pkg.register()
+
+
+def main(argv: list[str] | None = None) -> int:
+    if argv is None:
+        argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+    args = parse(argv)
+    import bpy
+
+    if args.blend:
+        if not Path(args.blend).is_file():
+            print(f"error: {args.blend} does not exist", file=sys.stderr)
+            return 1
+        bpy.ops.wm.open_mainfile(filepath=str(Path(args.blend).resolve()))
+    out = Path(args.out).resolve()
+    if bpy.data.filepath and Path(bpy.data.filepath).resolve() == out:
+        print("error: --out is the input file: choose another path (the input is never overwritten)", file=sys.stderr)
+        return 1
+    enable_addon()
+    if args.object not in bpy.data.objects:
+        print(f"error: no object named {args.object!r} in the scene (objects: "
+              f"{', '.join(o.name for o in bpy.data.objects)[:300]})", file=sys.stderr)
+        return 1
+    try:
+        res = bpy.ops.diffgrasp.generate_grasp(
+            object_name=args.object, frame_start=args.frame_start, frame_end=args.frame_end, seed=args.seed,
+            candidates=args.candidates, quality=args.quality, start_empty=args.start_empty, model=args.model,
+            export_path=args.export_npz)
+    except RuntimeError as e:  # the operator's ERROR report
+        print(f"error: {str(e).strip().splitlines()[-1].removeprefix('Error: ')}", file=sys.stderr)
+        return 1
+    if "FINISHED" not in res:
+        print("error: generation did not finish", file=sys.stderr)
+        return 1
+    out.parent.mkdir(parents=True, exist_ok=True)
+    bpy.ops.wm.save_as_mainfile(filepath=str(out), copy=True)
+    print(f"saved {out}")
+    if args.render:
+        render(args, bpy)
+    return 0
+
+
+def _compat():
+    """The enabled add-on's compat module (installed extension or this folder)."""
+    for name, mod in list(sys.modules.items()):
+        if name.endswith(".compat") and hasattr(mod, "eevee_engine") and hasattr(mod, "all_fcurves"):
+            return mod
+    raise RuntimeError("the DiffGrasp add-on is not loaded")
+
+
+def render(args, bpy) -> None:
+    compat = _compat()
+    scene = bpy.context.scene
+    eng = args.engine.upper()
+    scene.render.engine = {"EEVEE": compat.eevee_engine(), "WORKBENCH": "BLENDER_WORKBENCH"}.get(eng, eng)
+    if scene.render.engine == "CYCLES":
+        scene.cycles.samples = args.samples
+        scene.cycles.device = "CPU"
+    rig = next(o for o in bpy.data.objects if o.type == "ARMATURE" and o.get("diffgrasp_generated"))
+    fr = [int(round(k.co[0])) for k in compat.all_fcurves(rig.animation_data.action)[0].keyframe_points]
+    if scene.camera is None:
+        add_camera(bpy, rig)
+    folder = Path(args.render)
+    folder.mkdir(parents=True, exist_ok=True)
+    for f in fr[:: max(1, args.every)]:
+        scene.frame_set(f)
+        scene.render.filepath = str(folder / f"frame_{f:05d}.png")
+        bpy.ops.render.render(write_still=True)
+    print(f"rendered {len(fr[:: max(1, args.every)])} frames to {folder}")
+
+
+def add_camera(bpy, rig):
+    """A camera and a sun looking at the character from the front-right, if the scene has none."""
+    import math
+
+    from mathutils import Vector
+
+    scene = bpy.context.scene
+    cam = bpy.data.objects.new("DiffGrasp_camera", bpy.data.cameras.new("DiffGrasp_camera"))
+    scene.collection.objects.link(cam)
+    target = rig.matrix_world @ rig.pose.bones["spine3"].head
+    cam.location = target + Vector((1.6, -2.8, 0.3))
+    cam.rotation_euler = (target - cam.location).to_track_quat("-Z", "Y").to_euler()
+    cam.data.lens = 35
+    scene.camera = cam
+    sun = bpy.data.objects.new("DiffGrasp_sun", bpy.data.lights.new("DiffGrasp_sun", "SUN"))
+    sun.rotation_euler = (math.radians(40), 0, math.radians(30))
+    sun.data.energy = 3.0
+    scene.collection.objects.link(sun)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
