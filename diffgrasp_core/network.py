@@ -116,6 +116,34 @@ class DiffGraspNet(nn.Module):
         h = self.motion_in(x_n) + self.frame_pe_d[:T] + self.step_mlp(sinusoidal(n, self.cfg.d_model).to(x_n.dtype))[:, None]
         return self.motion_out(self.out_norm(self.decoder(h, memory)))
 
+    # --- sampling with cached cross-attention keys/values (eval only; same result as denoise) ---
+    def memory_kv(self, memory: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Per decoder layer, the cross-attention keys and values of the encoded conditions
+        (B, heads, 3T, d/heads): they do not change over the sampling steps, so compute them once."""
+        d, H = self.cfg.d_model, self.cfg.heads
+        B, M, _ = memory.shape
+        out = []
+        for layer in self.decoder.layers:
+            W, b = layer.multihead_attn.in_proj_weight, layer.multihead_attn.in_proj_bias
+            k = nn.functional.linear(memory, W[d:2 * d], b[d:2 * d]).view(B, M, H, d // H).transpose(1, 2)
+            v = nn.functional.linear(memory, W[2 * d:], b[2 * d:]).view(B, M, H, d // H).transpose(1, 2)
+            out.append((k, v))
+        return out
+
+    def denoise_cached(self, x_n: torch.Tensor, n: torch.Tensor, kv) -> torch.Tensor:
+        """``denoise`` with ``memory_kv``'s keys/values (the norm-first decoder layer written out)."""
+        B, T = x_n.shape[:2]
+        d, H = self.cfg.d_model, self.cfg.heads
+        h = self.motion_in(x_n) + self.frame_pe_d[:T] + self.step_mlp(sinusoidal(n, d).to(x_n.dtype))[:, None]
+        for layer, (k, v) in zip(self.decoder.layers, kv):
+            h = h + layer._sa_block(layer.norm1(h), None, None, False)
+            W, b = layer.multihead_attn.in_proj_weight, layer.multihead_attn.in_proj_bias
+            q = nn.functional.linear(layer.norm2(h), W[:d], b[:d]).view(B, T, H, d // H).transpose(1, 2)
+            a = nn.functional.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(B, T, d)
+            h = h + layer.dropout2(layer.multihead_attn.out_proj(a))
+            h = h + layer._ff_block(layer.norm3(h))
+        return self.motion_out(self.out_norm(h))
+
     def forward(self, x_n, n, obj, bps, ident):
         return self.denoise(x_n, n, self.encode(obj, bps, ident))
 

@@ -45,6 +45,7 @@ class SamplerConfig:
     blend: bool = True
     reguide_last: bool = False
     bf16: bool = True  # a bfloat16 copy of the network for sampling (guidance stays float32)
+    cache_kv: bool = True  # cross-attention keys/values of the conditions computed once per window
     overlap: int = 10  # frames imposed from the previous window in long clips
     guide: GuidanceConfig = GuidanceConfig()
 
@@ -220,6 +221,7 @@ class Sampler:
         t0 = time.perf_counter()
         with torch.no_grad():
             memory = self.net.encode(obj_n.to(dt), bps_n.to(dt), ident.to(dt))
+            kv = self.net.memory_kv(memory) if cfg.cache_kv else None
         x = torch.stack([torch.randn(T, D, generator=g) for g in gens])
         known_n = st.norm_motion(known_x) if known_x is not None else None
         km = known[..., None] if known is not None else None
@@ -232,7 +234,8 @@ class Sampler:
                 noise = torch.stack([torch.randn(T, D, generator=g) for g in gens])
                 x = torch.where(km, sched.add_noise(known_n, noise, nn_), x)
             with torch.no_grad():
-                x0 = self.net.denoise(x.to(dt), nn_, memory).float()
+                x0 = (self.net.denoise_cached(x.to(dt), nn_, kv) if kv is not None
+                      else self.net.denoise(x.to(dt), nn_, memory)).float()
             if km is not None:
                 x0 = torch.where(km, known_n, x0)
             if cfg.guidance and guided_n is None and n <= cfg.guide_at:

@@ -90,3 +90,15 @@ def test_network_shapes_config_and_ablation():
     x, n = torch.randn(1, 30, MOTION_DIM), torch.tensor([7])
     with torch.no_grad():
         assert torch.allclose(net(x, n, *args), net.denoise(x, n, net.encode(*args)), atol=1e-6)
+
+
+def test_cached_cross_attention_equals_the_decoder():
+    torch.manual_seed(0)
+    net = DiffGraspNet(NetworkConfig.preset("tiny", heads=2, dec_layers=2)).eval()
+    obj, bps, ident = torch.randn(3, 30, 12), torch.randn(3, 30, 1024, 3), torch.randn(3, 13)
+    x, n = torch.randn(3, 30, 339), torch.tensor([5, 500, 999])
+    with torch.no_grad():
+        mem = net.encode(obj, bps, ident)
+        a = net.denoise(x, n, mem)
+        b = net.denoise_cached(x, n, net.memory_kv(mem))
+    assert torch.allclose(a, b, atol=1e-5)

@@ -1,0 +1,124 @@
+"""Evaluation on held-out clips: the paper's eight metrics against the ground truth, the
+plausibility metrics and the sampling time, for a model and a sampler setting.
+
+Each test clip becomes a request as a user would make it: the object's mesh and world poses at
+the clip's rate, the subject's betas, and the body's true start (pelvis x, y and heading) pinned,
+so that the comparison with the ground truth is about the motion, not the placement.
+``simplify=k`` replaces the object's motion by k keyframes with slerp between (the paper's
+simplified-input experiment). Everything is evaluated at the model's 15 Hz.
+"""
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .api import GraspMotion, GraspRequest, cached_sdf, generate, get_body, interpolate_poses
+from .data.clips import Clip, read_dataset, resample_clip
+from .geometry import load_object
+from .metrics import MotionGeometry, paper_metrics, plausibility_metrics
+from .rotations import axis_angle_to_matrix
+
+PAPER_KEYS = ("hands_jpe", "mpjpe", "mpvpe", "foot_sliding", "collision_pct", "collision_depth", "contact_f1",
+              "contact_dist")
+PLAUS_KEYS = ("hand_penetration_mean_mm", "hand_penetration_p95_mm", "support_ratio", "in_grasp_sliding_mm_s",
+              "foot_skating", "floor_penetration_mm", "body_object_penetration_mm", "jerk")
+
+
+def test_clips(data: str | Path, split: str, n: int | None = None, seed: int = 0) -> list[Clip]:
+    idx = read_dataset(data)
+    ids = list(idx.split[split])
+    if n is not None and n < len(ids):
+        rng = np.random.default_rng(seed)
+        ids = [ids[i] for i in sorted(rng.choice(len(ids), n, replace=False))]
+    return [resample_clip(Clip.load(idx.clips[c]), 15.0) for c in ids]
+
+
+def _start(clip: Clip, body) -> tuple[float, float, float]:
+    R0 = axis_angle_to_matrix(torch.as_tensor(clip.poses[0, 0]))
+    J0 = body.rest_joints(torch.as_tensor(clip.betas))[0].numpy()
+    p = clip.transl[0] + J0
+    fwd = R0[:, 2].numpy()
+    return float(p[0]), float(p[1]), math.atan2(float(fwd[1]), float(fwd[0]))
+
+
+def geometry_of(body, poses: np.ndarray, transl: np.ndarray, betas: np.ndarray, geom, obj_rot, obj_transl,
+                grid=None) -> MotionGeometry:
+    """poses (T, 55, 3) axis-angle, transl (T, 3) -> the metrics' MotionGeometry (full mesh)."""
+    V, J = [], []
+    with torch.no_grad():
+        b = torch.as_tensor(betas, dtype=torch.float32)[None]
+        for s in range(0, len(poses), 64):
+            out = body(axis_angle_to_matrix(torch.as_tensor(poses[s:s + 64], dtype=torch.float32)), b,
+                       torch.as_tensor(transl[s:s + 64], dtype=torch.float32), vertices="all")
+            V.append(out.vertices.numpy())
+            J.append(out.joints.numpy())
+    hands = (body.vertex_set("left_hand").numpy(), body.vertex_set("right_hand").numpy())
+    m = MotionGeometry(np.concatenate(J), np.concatenate(V), hands, geom, np.asarray(obj_rot), np.asarray(obj_transl))
+    m.grid = grid
+    return m
+
+
+def simplified_track(clip: Clip, keys: int) -> tuple[np.ndarray, np.ndarray]:
+    """The object's motion as ``keys`` evenly spaced keyframes, slerp/lerp between."""
+    T = clip.frames
+    at = np.unique(np.linspace(0, T - 1, keys).round().astype(int))
+    R, t = interpolate_poses(clip.obj_rot[at].astype(np.float64), clip.obj_transl[at].astype(np.float64),
+                             at.astype(np.float64), np.arange(T, dtype=np.float64))
+    return R, t
+
+
+def evaluate(data: str | Path, split: str, model: str | None = None, n_clips: int | None = 12, sampler: str = "fast",
+             guidance: bool = True, options: dict | None = None, simplify: int | None = None, seed: int = 0,
+             samples: int = 1, progress=None) -> dict:
+    """Mean metrics over the split's clips (or a seeded subset of ``n_clips``)."""
+    idx = read_dataset(data)
+    clips = test_clips(data, split, n_clips)
+    body = get_body(None, "neutral")
+    rows = []
+    objects = {}
+    for i, c in enumerate(clips):
+        if c.object_id not in objects:
+            objects[c.object_id] = load_object(idx.object_path(c.object_id), name=c.object_id)
+        g = objects[c.object_id]
+        R, t = (c.obj_rot, c.obj_transl) if simplify is None else simplified_track(c, simplify)
+        M = np.tile(np.eye(4), (c.frames, 1, 1))
+        M[:, :3, :3], M[:, :3, 3] = R, t
+        req = GraspRequest(fps=15.0, matrices=M, mesh=g, betas=tuple(float(b) for b in c.betas), model=model,
+                           start=_start(c, body), sampler=sampler, guidance=guidance, options=dict(options or {}),
+                           samples=samples, seed=seed + i)
+        t0 = time.perf_counter()
+        m: GraspMotion = generate(req)
+        dt = time.perf_counter() - t0
+        grid = cached_sdf(g)
+        pred = geometry_of(body, m.poses.reshape(-1, 55, 3), m.trans, m.betas, g, c.obj_rot, c.obj_transl, grid)
+        true = geometry_of(body, c.poses, c.transl, c.betas, g, c.obj_rot, c.obj_transl, grid)
+        row = paper_metrics(pred, true)
+        allh = np.concatenate(pred.hand_ids)
+        rest = np.setdiff1d(np.arange(body.num_vertices), allh)[::8]
+        row.update(plausibility_metrics(pred, body_ids_no_hands=rest))
+        row["seconds"] = dt
+        row["seconds_per_10s"] = dt / (c.frames / 15.0) * 10
+        rows.append(row)
+        if progress:
+            progress(i + 1, len(clips), row)
+    keys = rows[0].keys()
+    out = {k: float(np.mean([r[k] for r in rows])) for k in keys}
+    out["clips"] = len(rows)
+    return out
+
+
+def ground_truth_plausibility(data: str | Path, split: str, n_clips: int | None = 12) -> dict:
+    """The plausibility metrics of the test clips themselves (the generator's own quality)."""
+    idx = read_dataset(data)
+    body = get_body(None, "neutral")
+    rows = []
+    for c in test_clips(data, split, n_clips):
+        g = load_object(idx.object_path(c.object_id), name=c.object_id)
+        m = geometry_of(body, c.poses, c.transl, c.betas, g, c.obj_rot, c.obj_transl, cached_sdf(g))
+        rest = np.setdiff1d(np.arange(body.num_vertices), np.concatenate(m.hand_ids))[::8]
+        rows.append(plausibility_metrics(m, body_ids_no_hands=rest))
+    return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
