@@ -17,9 +17,53 @@ from .api import RequestError
 REPO = Path(__file__).resolve().parents[1]
 
 
+EXAMPLE = REPO / "examples" / "mug"
+
+
 def _cmd_demo(args) -> int:
-    """The README's main job (until a trained model is bundled): load the free body, render it."""
-    return _cmd_body_picture(args)
+    """The README's main job: a grasp for the bundled example (a mug lifted to the mouth) with the
+    bundled model -> out/demo.npz, out/demo.gif (three views), out/demo.blend (when bpy is there)."""
+    import importlib.util
+    import subprocess
+
+    import numpy as np
+
+    from .api import GraspRequest, generate, get_body, read_motion_json
+    from .data.clips import Clip
+    from .viz import render_clip_gif
+
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    mot = read_motion_json(EXAMPLE / "MOTION.json")
+    req = GraspRequest(fps=mot["fps"], keyframes=mot["keyframes"], mesh_path=str(EXAMPLE / "mug.ply"),
+                       model=args.model, samples=args.samples, seed=args.seed)
+    print(f"[demo] generating a grasp for {EXAMPLE / 'mug.ply'} ({len(mot['keyframes'])} keyframes at {mot['fps']} fps)")
+    m = generate(req, progress=_Progress())
+    npz = m.save(out / "demo.npz")
+    print(f"[demo] wrote {npz} ({len(m.frames)} frames, {m.timings['total']:.1f} s)")
+    for k, v in m.metrics.items():
+        print(f"  {k:28s} {v:.4g}")
+    import trimesh
+
+    mesh = trimesh.load(EXAMPLE / "mug.ply", force="mesh", process=False)
+    every = max(1, int(round(m.fps / 7.5)))
+    P = m.object_poses
+    clip = Clip("demo", "mug (YCB 025)", "free body", m.gender, m.betas, m.fps, m.trans.astype(np.float32),
+                m.poses.reshape(-1, 55, 3).astype(np.float32), P[:, :3, :3], P[:, :3, 3], m.contact,
+                extra={"table_h": float(P[0, 2, 3])})
+    gif = render_clip_gif(get_body(None, "neutral"), clip, mesh, out / "demo.gif", every=every, views=(0.0, 75.0, -60.0))
+    print(f"[demo] wrote {gif}")
+    if importlib.util.find_spec("bpy") is None:
+        print("[demo] bpy is not installed: skipping out/demo.blend (pip install bpy==5.0.1)")
+        return 0
+    r = subprocess.run([sys.executable, str(REPO / "blender_addon" / "import_npz.py"), str(npz), "--object",
+                        str(EXAMPLE / "mug.ply"), "--out", str(out / "demo.blend"), "--table"],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        print(f"error: writing demo.blend failed: {(r.stderr.strip().splitlines() or ['?'])[-1]}", file=sys.stderr)
+        return 1
+    print(f"[demo] wrote {out / 'demo.blend'} (open it in Blender 4.2+ and press play)")
+    return 0
 
 
 def _cmd_body_picture(args) -> int:
@@ -205,9 +249,11 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--gender", default="neutral", help="neutral, male or female (real SMPL-X only)")
         sp.add_argument("--betas", default=None, help="comma-separated shape coefficients, e.g. 1.5,0,-1")
 
-    d = sub.add_parser("demo", help="the main job: render the bundled body posed (out/free_body.png)")
-    body_opts(d)
-    d.add_argument("--out", default=str(REPO / "out" / "free_body.png"))
+    d = sub.add_parser("demo", help="the main job: a grasp for the bundled mug example (out/demo.npz, .gif, .blend)")
+    d.add_argument("--out-dir", default=str(REPO / "out"))
+    d.add_argument("--model", default=None, help="model folder (default: the bundled model)")
+    d.add_argument("--samples", type=int, default=2, help="candidates; the most plausible is kept")
+    d.add_argument("--seed", type=int, default=0)
     d.set_defaults(func=_cmd_demo)
 
     bp = sub.add_parser("body-picture", help="render a body in T-pose, a reach pose and fists")

@@ -165,8 +165,16 @@ def _shade_colored(ax, verts, faces, colors, view, up, pad: float = 0.05):
     ax.axis("off")
 
 
-def render_clip_gif(model, clip, mesh, out_path: str | Path, every: int = 2, size: float = 3.2) -> Path:
-    """An animated GIF of one clip (every ``every``-th frame), the same shading as the sheets."""
+def _turn(view: np.ndarray, degrees: float) -> np.ndarray:
+    a = np.radians(degrees)
+    c, s = np.cos(a), np.sin(a)
+    return np.array([c * view[0] - s * view[1], s * view[0] + c * view[1], view[2]])
+
+
+def render_clip_gif(model, clip, mesh, out_path: str | Path, every: int = 2, size: float = 3.2,
+                    views: tuple = (0.0,)) -> Path:
+    """An animated GIF of one clip (every ``every``-th frame), the same shading as the sheets;
+    ``views``: azimuths (degrees) turned from the front-right view, one panel each."""
     import io
 
     import matplotlib
@@ -187,16 +195,18 @@ def render_clip_gif(model, clip, mesh, out_path: str | Path, every: int = 2, siz
     fwd, view = _clip_view(rm[0, 0].numpy())
     tab = _table_mesh(clip, fwd)
     frames = []
-    lims = None
+    lims = [None] * len(views)
     for c, f in enumerate(idx):
-        fig, ax = plt.subplots(figsize=(size, size * 1.3))
+        fig, axes = plt.subplots(1, len(views), figsize=(size * len(views), size * 1.3), squeeze=False)
         allv, allf, cols = _scene(V[c], faces, clip, mesh, f, tab)
-        _shade_colored(ax, allv, allf, cols, view, np.array([0, 0, 1.0]))
-        if lims is None:
-            lims = (ax.get_xlim(), ax.get_ylim())
-        ax.set_xlim(*lims[0])
-        ax.set_ylim(*lims[1])
-        ax.set_title(f"{clip.object_id} t={f / clip.fps:.1f}s", fontsize=7)
+        for k, az in enumerate(views):
+            ax = axes[0, k]
+            _shade_colored(ax, allv, allf, cols, _turn(view, az), np.array([0, 0, 1.0]))
+            if lims[k] is None:
+                lims[k] = (ax.get_xlim(), ax.get_ylim())
+            ax.set_xlim(*lims[k][0])
+            ax.set_ylim(*lims[k][1])
+        axes[0, 0].set_title(f"{clip.object_id} t={f / clip.fps:.1f}s", fontsize=7)
         buf = io.BytesIO()
         fig.savefig(buf, format="png", dpi=60)
         plt.close(fig)
