@@ -35,6 +35,10 @@ VARIANTS = {
     "fast, 20 steps": dict(options={"steps": 20}),
     "fast, 100 steps": dict(options={"steps": 100}),
     "fast, DDIM eta 0": dict(options={"eta": 0.0}),
+    "fast, body betas0 +2 (tall)": dict(betas=(2.0,) + (0.0,) * 9),
+    "fast, body betas0 -2 (short)": dict(betas=(-2.0,) + (0.0,) * 9),
+    "fast, no guidance, betas0 +2": dict(guidance=False, betas=(2.0,) + (0.0,) * 9),
+    "fast, no guidance, betas0 -2": dict(guidance=False, betas=(-2.0,) + (0.0,) * 9),
 }
 SHOW = ("contact_f1", "hands_jpe", "mpjpe", "collision_pct", "contact_dist", "foot_sliding", "hand_penetration_p95_mm",
         "support_ratio", "in_grasp_sliding_mm_s", "floor_penetration_mm", "seconds_per_10s")

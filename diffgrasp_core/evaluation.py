@@ -73,8 +73,10 @@ def simplified_track(clip: Clip, keys: int) -> tuple[np.ndarray, np.ndarray]:
 
 def evaluate(data: str | Path, split: str, model: str | None = None, n_clips: int | None = 12, sampler: str = "fast",
              guidance: bool = True, options: dict | None = None, simplify: int | None = None, seed: int = 0,
-             samples: int = 1, progress=None) -> dict:
-    """Mean metrics over the split's clips (or a seeded subset of ``n_clips``)."""
+             samples: int = 1, betas: tuple | None = None, progress=None) -> dict:
+    """Mean metrics over the split's clips (or a seeded subset of ``n_clips``). ``betas``
+    replaces the subjects' shapes (a differently proportioned body: then only the plausibility
+    metrics mean something, the ground truth has another body)."""
     idx = read_dataset(data)
     clips = test_clips(data, split, n_clips)
     body = get_body(None, "neutral")
@@ -87,7 +89,8 @@ def evaluate(data: str | Path, split: str, model: str | None = None, n_clips: in
         R, t = (c.obj_rot, c.obj_transl) if simplify is None else simplified_track(c, simplify)
         M = np.tile(np.eye(4), (c.frames, 1, 1))
         M[:, :3, :3], M[:, :3, 3] = R, t
-        req = GraspRequest(fps=15.0, matrices=M, mesh=g, betas=tuple(float(b) for b in c.betas), model=model,
+        req = GraspRequest(fps=15.0, matrices=M, mesh=g, model=model,
+                           betas=tuple(float(b) for b in (c.betas if betas is None else betas)),
                            start=_start(c, body), sampler=sampler, guidance=guidance, options=dict(options or {}),
                            samples=samples, seed=seed + i)
         t0 = time.perf_counter()
@@ -122,3 +125,83 @@ def ground_truth_plausibility(data: str | Path, split: str, n_clips: int | None 
         rest = np.setdiff1d(np.arange(body.num_vertices), np.concatenate(m.hand_ids))[::8]
         rows.append(plausibility_metrics(m, body_ids_no_hands=rest))
     return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+
+
+def _canonical(clip: Clip, body):
+    from .representation import CanonicalFrame
+
+    R0 = axis_angle_to_matrix(torch.as_tensor(clip.poses[0, 0]))
+    J0 = body.rest_joints(torch.as_tensor(clip.betas))[0]
+    return CanonicalFrame.facing(R0, J0 + torch.as_tensor(clip.transl[0])), J0
+
+
+def _object_feature(clip: Clip, body, geom, n: int = 16) -> np.ndarray:
+    """The object centroid's path in the clip's canonical frame at n normalised times (n, 3)."""
+    cf, _ = _canonical(clip, body)
+    c = np.einsum("tij,j->ti", clip.obj_rot, geom.centroid) + clip.obj_transl
+    at = np.linspace(0, clip.frames - 1, n)
+    i0 = np.floor(at).astype(int)
+    i1 = np.minimum(i0 + 1, clip.frames - 1)
+    w = (at - i0)[:, None]
+    p = c[i0] * (1 - w) + c[i1] * w
+    return cf.points(torch.as_tensor(p, dtype=torch.float32)).numpy()
+
+
+def retrieval_baseline(data: str | Path, split: str, n_clips: int | None = 12, progress=None) -> dict:
+    """Nearest-neighbour retrieval: for each test clip, the training clip whose object path (in
+    the body's canonical frame, at 16 normalised times, plus its duration) is closest; its body
+    motion is time-warped to the test clip's length and placed at the test body's true start.
+    Scored like ``evaluate`` (paper metrics against the ground truth + plausibility)."""
+    from .representation import CanonicalFrame
+
+    idx = read_dataset(data)
+    body = get_body(None, "neutral")
+    geoms = {}
+
+    def geom(o):
+        if o not in geoms:
+            geoms[o] = load_object(idx.object_path(o), name=o)
+        return geoms[o]
+
+    train = [resample_clip(Clip.load(idx.clips[c]), 15.0) for c in idx.split["train"]]
+    feats = np.stack([_object_feature(c, body, geom(c.object_id)).reshape(-1) for c in train])
+    durs = np.array([c.frames for c in train], dtype=np.float64)
+    rows = []
+    for i, c in enumerate(test_clips(data, split, n_clips)):
+        t0 = time.perf_counter()
+        g = geom(c.object_id)
+        f = _object_feature(c, body, g).reshape(-1)
+        cost = np.linalg.norm(feats - f, axis=1) / np.sqrt(16) + 0.05 * np.abs(np.log(durs / c.frames))
+        src = train[int(np.argmin(cost))]
+        # time-warp the source motion to the test clip's length
+        src_t = np.linspace(0, 1, src.frames)
+        dst_t = np.linspace(0, 1, c.frames)
+        rm = axis_angle_to_matrix(torch.as_tensor(src.poses, dtype=torch.float64)).numpy()
+        Rw, tw = interpolate_poses(rm, src.transl.astype(np.float64), src_t, dst_t)
+        # source canonical -> test world (the test body's true start)
+        cf_src, J0s = _canonical(src, body)
+        go, tr = cf_src.body(torch.as_tensor(Rw[:, 0], dtype=torch.float32), torch.as_tensor(tw, dtype=torch.float32), J0s)
+        x, y, h = _start(c, body)
+        J0 = body.rest_joints(torch.as_tensor(c.betas))[0]
+        inv = CanonicalFrame.placement(x, y, h).inverse()
+        go, tr = inv.body(go, tr + J0s - J0, J0)  # the test body's own rest pelvis
+        poses = Rw.copy()
+        poses[:, 0] = go.numpy()
+        from .rotations import matrix_to_axis_angle
+
+        aa = matrix_to_axis_angle(torch.as_tensor(poses)).numpy()
+        dt = time.perf_counter() - t0
+        grid = cached_sdf(g)
+        pred = geometry_of(body, aa, tr.numpy(), c.betas, g, c.obj_rot, c.obj_transl, grid)
+        true = geometry_of(body, c.poses, c.transl, c.betas, g, c.obj_rot, c.obj_transl, grid)
+        row = paper_metrics(pred, true)
+        rest = np.setdiff1d(np.arange(body.num_vertices), np.concatenate(pred.hand_ids))[::8]
+        row.update(plausibility_metrics(pred, body_ids_no_hands=rest))
+        row["seconds"] = dt
+        row["seconds_per_10s"] = dt / (c.frames / 15.0) * 10
+        rows.append(row)
+        if progress:
+            progress(i + 1, n_clips, row)
+    out = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+    out["clips"] = len(rows)
+    return out

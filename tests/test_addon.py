@@ -120,3 +120,32 @@ def test_batch_script_end_to_end(tiny_model, tmp_path):
                          "--out", str(tmp_path / "x.blend"), "--model", str(tiny_model)], env=env,
                         capture_output=True, text=True, timeout=300)
     assert r3.returncode == 1 and "no object named 'Nope'" in r3.stderr and not (tmp_path / "x.blend").exists()
+
+
+def test_demo_writes_npz_gif_and_blend(tiny_model, tmp_path):
+    """The main job's command end to end (with the tiny model): npz, gif and a .blend whose
+    character and mug are animated."""
+    pytest.importorskip("bpy")
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"), TMPDIR=str(tmp_path))
+    r = subprocess.run([sys.executable, "-m", "diffgrasp_core", "demo", "--model", str(tiny_model), "--out-dir",
+                        str(tmp_path / "out"), "--samples", "1"], env=env, capture_output=True, text=True, timeout=900,
+                       cwd=REPO)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    for name in ("demo.npz", "demo.gif", "demo.blend"):
+        assert (tmp_path / "out" / name).is_file(), name
+    assert "support_ratio" in r.stdout
+    check = tmp_path / "check.py"
+    check.write_text(
+        "import bpy, sys\n"
+        "bpy.ops.wm.open_mainfile(filepath=sys.argv[-1])\n"
+        "rig = [o for o in bpy.data.objects if o.type == 'ARMATURE'][0]\n"
+        "mug = bpy.data.objects['mug']\n"
+        "s = bpy.context.scene\n"
+        "s.frame_set(s.frame_start); z0 = mug.matrix_world.translation.z; p0 = rig.pose.bones['right_wrist'].matrix.copy()\n"
+        "s.frame_set((s.frame_start + s.frame_end) // 2); z1 = mug.matrix_world.translation.z\n"
+        "p1 = rig.pose.bones['right_wrist'].matrix\n"
+        "print('RESULT', len(rig.data.bones), round(z1 - z0, 3), (p1.translation - p0.translation).length > 0.01, s.frame_end - s.frame_start + 1)\n")
+    r2 = subprocess.run([sys.executable, str(check), str(tmp_path / "out" / "demo.blend")], env=env, capture_output=True,
+                        text=True, timeout=300)
+    res = r2.stdout.split("RESULT")[-1].split()
+    assert res[0] == "55" and float(res[1]) > 0.2 and res[2] == "True" and int(res[3]) == 196

@@ -299,3 +299,14 @@ def test_cli_generate_and_evaluate(tiny_model, box, tmp_path):
     assert r.returncode == 2 and "error:" in r.stderr and not bad.exists()
     r = _cli("generate", "--bogus")
     assert r.returncode == 2 and "unrecognized arguments" in r.stderr or "required" in r.stderr
+
+
+def test_evaluation_and_retrieval_baseline(tiny_model):
+    from diffgrasp_core.evaluation import PAPER_KEYS, PLAUS_KEYS, evaluate, retrieval_baseline
+
+    data = tiny_model.parent
+    r = evaluate(data, "val", model=str(tiny_model), n_clips=1, options={"steps": 10})
+    assert set(PAPER_KEYS) | set(PLAUS_KEYS) <= set(r) and r["clips"] == 1 and 0 <= r["contact_f1"] <= 1
+    # retrieving a training clip finds itself: no error against its own ground truth
+    b = retrieval_baseline(data, "train", 1)
+    assert b["hands_jpe"] < 0.05 and b["mpjpe"] < 0.05 and b["contact_f1"] == 1.0
