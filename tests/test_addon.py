@@ -149,3 +149,35 @@ def test_demo_writes_npz_gif_and_blend(tiny_model, tmp_path):
                         text=True, timeout=300)
     res = r2.stdout.split("RESULT")[-1].split()
     assert res[0] == "55" and float(res[1]) > 0.2 and res[2] == "True" and int(res[3]) == 196
+
+
+def test_addon_enables_without_torch_and_says_so(tmp_path):
+    """Blender's own Python has no torch: the add-on must still enable, name the problem and
+    refuse to generate with a clear message (Install Dependencies is offered)."""
+    pytest.importorskip("bpy")
+    sys.path.insert(0, str(REPO))
+    import build_addon
+
+    zip_path = build_addon.main(["--out", str(tmp_path / "dist"), "--build-dir", str(tmp_path / "build")])
+    script = tmp_path / "notorch.py"
+    script.write_text(
+        "import sys\n"
+        "sys.modules['torch'] = None  # import torch -> ImportError, as in a stock Blender\n"
+        "import bpy\n"
+        f"bpy.ops.extensions.package_install_files(filepath={str(zip_path)!r}, repo='user_default', enable_on_install=True)\n"
+        "mod = 'bl_ext.user_default.diffgrasp'\n"
+        "assert mod in bpy.context.preferences.addons\n"
+        "status = sys.modules[mod + '.core_bridge'].dependency_status()\n"
+        "print('STATUS', status)\n"
+        "assert hasattr(bpy.ops.diffgrasp, 'install_dependencies')\n"
+        "bpy.ops.mesh.primitive_cube_add()\n"
+        "try:\n"
+        "    bpy.ops.diffgrasp.generate_grasp()\n"
+        "    print('NOERROR')\n"
+        "except RuntimeError as e:\n"
+        "    print('ERROR', str(e).strip().splitlines()[-1])\n")
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"), TMPDIR=str(tmp_path))
+    r = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "STATUS PyTorch is not installed" in r.stdout and "Install Dependencies" in r.stdout
+    assert "ERROR" in r.stdout and "PyTorch is not installed" in r.stdout.split("ERROR")[-1]
