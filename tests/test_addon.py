@@ -181,3 +181,27 @@ def test_addon_enables_without_torch_and_says_so(tmp_path):
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     assert "STATUS PyTorch is not installed" in r.stdout and "Install Dependencies" in r.stdout
     assert "ERROR" in r.stdout and "PyTorch is not installed" in r.stdout.split("ERROR")[-1]
+
+
+BUNDLED = REPO / "models" / "diffgrasp_small" / "config.json"
+
+
+@pytest.mark.skipif(not BUNDLED.is_file(), reason="no bundled model")
+def test_bundled_model_holds_the_object_in_blender(tmp_path):
+    """End to end with the bundled model, measured in Blender on the evaluated meshes: in >= 90%
+    of the frames where the object moves or is lifted a hand vertex is within 1.5 cm of its
+    surface, and no hand vertex is ever more than 1 cm inside."""
+    pytest.importorskip("bpy")
+    sys.path.insert(0, str(REPO))
+    import build_addon
+
+    zip_path = build_addon.main(["--out", str(tmp_path / "dist"), "--build-dir", str(tmp_path / "build")])
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"), TMPDIR=str(tmp_path))
+    out = tmp_path / "geometry.json"
+    r = subprocess.run([sys.executable, str(REPO / "tests" / "blender_geometry.py"), str(zip_path), str(out)],
+                       env=env, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0 and "DONE" in r.stdout, r.stdout[-3000:] + r.stderr[-3000:]
+    res = json.loads(out.read_text())
+    assert res["result"] == ["FINISHED"] and res["frames_needing_support"] > 60
+    assert res["held_share"] >= 0.9, res["held_share"]
+    assert res["deepest_cm"] <= 1.0, res["deepest_cm"]

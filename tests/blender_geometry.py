@@ -1,0 +1,78 @@
+"""Inside bpy (from tests/test_addon.py): python blender_geometry.py ZIP OUT_JSON [MODEL].
+
+Installs the extension, keyframes a mug-sized cylinder (rest on a table, lift, carry, put down) at
+30 fps, generates with the bundled model (or MODEL), and measures in Blender itself, per frame
+where the object moves or is lifted: the smallest distance from the evaluated character's hand
+vertices to the evaluated object surface, and the deepest hand vertex inside it."""
+import json
+import sys
+
+import bpy
+import numpy as np
+from mathutils import Vector
+from mathutils.bvhtree import BVHTree
+
+args = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+zip_path, out_json = args[0], args[1]
+model = args[2] if len(args) > 2 else ""
+bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
+MOD = "bl_ext.user_default.diffgrasp"
+core = sys.modules[MOD + ".core_bridge"].core()
+bpy.ops.wm.read_homefile(use_empty=True)
+s = bpy.context.scene
+s.render.fps = 30
+bpy.ops.mesh.primitive_cylinder_add(radius=0.04, depth=0.11, location=(0.05, -0.5, 0.78 + 0.055))
+ob = bpy.context.active_object
+ob.name = "Cup"
+keys = [(1, (0.05, -0.5, 0.835), 0.0), (25, (0.05, -0.5, 0.835), 0.0), (60, (0.08, -0.38, 1.1), 0.3),
+        (90, (-0.05, -0.4, 1.05), -0.2), (110, (0.05, -0.5, 0.835), 0.0), (120, (0.05, -0.5, 0.835), 0.0)]
+for f, loc, yaw in keys:
+    ob.location = loc
+    ob.rotation_euler = (0, 0, yaw)
+    ob.keyframe_insert("location", frame=f)
+    ob.keyframe_insert("rotation_euler", frame=f)
+res = bpy.ops.diffgrasp.generate_grasp(object_name="Cup", model=model, candidates=2)
+rig = [o for o in bpy.data.objects if o.type == "ARMATURE"][0]
+body_ob = rig.children[0]
+body = core.api.get_body(None, "neutral")
+hands = np.concatenate([body.vertex_set("left_hand").numpy(), body.vertex_set("right_hand").numpy()])
+rows = []
+prev = None
+for f in range(1, 121):
+    s.frame_set(f)
+    dg = bpy.context.evaluated_depsgraph_get()
+    oe = ob.evaluated_get(dg)
+    me = oe.to_mesh()
+    M = oe.matrix_world.copy()
+    verts = [M @ v.co for v in me.vertices]
+    polys = [tuple(p.vertices) for p in me.polygons]
+    oe.to_mesh_clear()
+    tree = BVHTree.FromPolygons(verts, polys)
+    be = body_ob.evaluated_get(dg)
+    bm = be.to_mesh()
+    co = np.zeros(len(bm.vertices) * 3)
+    bm.vertices.foreach_get("co", co)
+    BM = np.array(be.matrix_world)
+    be.to_mesh_clear()
+    hv = co.reshape(-1, 3)[hands] @ BM[:3, :3].T + BM[:3, 3]
+    near, deep = 1e9, 0.0
+    for p in hv:
+        loc, nrm, _, d = tree.find_nearest(Vector(p))
+        if loc is None:
+            continue
+        inside = (Vector(p) - loc).dot(nrm) < 0
+        near = min(near, 0.0 if inside else d)
+        if inside:
+            deep = max(deep, d)
+    pos = np.array(M.translation)
+    moving = prev is not None and np.linalg.norm(pos - prev) > 1e-4
+    lifted = pos[2] > 0.835 + 0.01
+    rows.append({"frame": f, "near": near, "deep": deep, "moving": bool(moving), "lifted": bool(lifted)})
+    prev = pos
+need = [r for r in rows if r["moving"] or r["lifted"]]
+out = {"result": sorted(res), "frames_needing_support": len(need),
+       "held_share": float(np.mean([r["near"] < 0.015 for r in need])),
+       "deepest_cm": float(max(r["deep"] for r in rows) * 100), "rows": rows}
+with open(out_json, "w") as fh:
+    json.dump(out, fh)
+print("DONE", out["held_share"], out["deepest_cm"])
