@@ -1,0 +1,82 @@
+"""The evaluation report: python benchmarks/evaluation_report.py --data DIR [--model M] [--clips 12]
+
+Rows (methods) x the paper's eight metrics (Table 1 layout) on both held-out splits (unseen
+objects, unseen subjects), then the plausibility metrics and the sampling time; plus the
+simplified-input experiment (unseen objects driven by 6 keyframes with slerp between). Writes
+JSON (--json) and the markdown tables (--md) that docs/EVALUATION.md is made from."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from diffgrasp_core.evaluation import (PAPER_KEYS, PLAUS_KEYS, evaluate, ground_truth_plausibility,  # noqa: E402
+                                       retrieval_baseline)
+
+PAPER_HEAD = ("Hands JPE (cm)", "MPJPE (cm)", "MPVPE (cm)", "FS", "Coll. %", "Depth (cm)", "Contact F1", "C. dist (cm)")
+PLAUS_HEAD = ("pen. mean (mm)", "pen. p95 (mm)", "support", "sliding (mm/s)", "foot skate", "floor (mm)",
+              "body-obj (mm)", "jerk (m/s^3)")
+
+
+def methods(model, paper_clips):
+    return {
+        "DiffGrasp, guidance (fast, default)": lambda d, s, n: evaluate(d, s, model=model, n_clips=n),
+        "DiffGrasp, no guidance (fast)": lambda d, s, n: evaluate(d, s, model=model, n_clips=n, guidance=False),
+        "DiffGrasp, guidance (paper sampler)": lambda d, s, n: evaluate(d, s, model=model, n_clips=min(n, paper_clips),
+                                                                         sampler="paper"),
+        "Nearest-neighbour retrieval": lambda d, s, n: retrieval_baseline(d, s, n),
+    }
+
+
+def table(rows: dict, keys, head) -> str:
+    out = ["| method | " + " | ".join(head) + " | clips |", "|---" * (len(head) + 2) + "|"]
+    for name, r in rows.items():
+        out.append(f"| {name} | " + " | ".join(f"{r[k]:.4g}" if k in r else "-" for k in keys)
+                   + f" | {r.get('clips', '')} |")
+    return "\n".join(out)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--model", default=None)
+    ap.add_argument("--clips", type=int, default=12)
+    ap.add_argument("--paper-clips", type=int, default=4, help="clips for the slow paper sampler")
+    ap.add_argument("--json", default="evaluation.json")
+    ap.add_argument("--md", default="evaluation.md")
+    a = ap.parse_args()
+    res = {}
+    for split in ("test_objects", "test_subjects"):
+        res[split] = {}
+        for name, fn in methods(a.model, a.paper_clips).items():
+            t = time.time()
+            res[split][name] = fn(a.data, split, a.clips)
+            print(f"{split} | {name}: {time.time() - t:.0f} s  F1 {res[split][name]['contact_f1']:.3f}", flush=True)
+        res[split]["Ground truth (the generator's clips)"] = ground_truth_plausibility(a.data, split, a.clips)
+    t = time.time()
+    res["simplified"] = {
+        "DiffGrasp, guidance, dense object motion": res["test_objects"]["DiffGrasp, guidance (fast, default)"],
+        "DiffGrasp, guidance, 6 keyframes + slerp": evaluate(a.data, "test_objects", model=a.model, n_clips=a.clips,
+                                                              simplify=6),
+        "DiffGrasp, no guidance, 6 keyframes + slerp": evaluate(a.data, "test_objects", model=a.model, n_clips=a.clips,
+                                                                 simplify=6, guidance=False),
+    }
+    print(f"simplified: {time.time() - t:.0f} s", flush=True)
+    Path(a.json).write_text(json.dumps(res, indent=1))
+    md = []
+    for split, title in (("test_objects", "Unseen objects"), ("test_subjects", "Unseen body shapes")):
+        rows = {k: v for k, v in res[split].items() if "contact_f1" in v}
+        md += [f"### {title}: the paper's metrics (Table 1 layout)", "", table(rows, PAPER_KEYS, PAPER_HEAD), "",
+               f"### {title}: plausibility and time", "",
+               table(res[split], PLAUS_KEYS + ("seconds_per_10s",), PLAUS_HEAD + ("s per 10 s",)), ""]
+    md += ["### Simplified input (unseen objects)", "", table(res["simplified"], PAPER_KEYS, PAPER_HEAD), ""]
+    Path(a.md).write_text("\n".join(md))
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()
