@@ -233,6 +233,26 @@ def _cmd_evaluate(args) -> int:
     return 0
 
 
+def _cmd_export(args) -> int:
+    """A run folder's model -> a release folder (bfloat16 weights by default), loadable as --model."""
+    import json
+
+    import torch
+
+    from .checkpoint import load_model, save_model
+
+    m = load_model(args.run)
+    cfg = dict(m.config)
+    cfg["released_from"] = {"run": Path(args.run).name, "steps": cfg.get("steps"), "note": args.note}
+    out = save_model(args.out, m.net, m.stats, m.basis, cfg, dtype=torch.bfloat16 if not args.fp32 else None,
+                     extra=m.extra)
+    load_model(out)  # it loads back
+    size = sum(f.stat().st_size for f in Path(out).iterdir()) / 1e6
+    print(f"exported {args.run} (step {cfg.get('steps')}) to {out} ({size:.1f} MB)")
+    print(json.dumps(cfg["released_from"]))
+    return 0
+
+
 def _cmd_bench(args) -> int:
     from .bench import run_bench
 
@@ -323,6 +343,13 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--model", default=None)
     be.add_argument("--quick", action="store_true", help="the 30-frame clip only")
     be.set_defaults(func=_cmd_bench)
+
+    ex = sub.add_parser("export", help="copy a trained run's model to a release folder (bfloat16 weights)")
+    ex.add_argument("run", help="the training run folder")
+    ex.add_argument("out", help="e.g. models/diffgrasp_small")
+    ex.add_argument("--fp32", action="store_true", help="keep float32 weights")
+    ex.add_argument("--note", default="", help="a note stored in config.json")
+    ex.set_defaults(func=_cmd_export)
 
     fx = sub.add_parser("make-fixture", help="write the tiny test dataset (a body carrying a box)")
     fx.add_argument("--out", required=True)
