@@ -178,6 +178,7 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
         """Main thread: write the result into the scene (and the .npz if asked)."""
         if self.export_path:
             motion.save(bpy.path.abspath(self.export_path))
+        t_build = time.perf_counter()
         data = core_bridge.character_data(c, motion, st["smplx_dir"] if st["body"] == "SMPLX" else None,
                                           motion.gender)
         if st["replace"]:
@@ -185,6 +186,10 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
                                        and o.get("diffgrasp_target") == ob.name])
         rig = scene_io.build_character(context, data, name=f"DiffGrasp_{ob.name}")
         rig["diffgrasp_target"] = ob.name
+        import json as _json
+
+        timings = dict(motion.timings, blender_write=time.perf_counter() - t_build)
+        rig["diffgrasp_timings"] = _json.dumps({k: round(v, 4) for k, v in timings.items()})
         for child in rig.children:
             child["diffgrasp_target"] = ob.name
         settings = getattr(context.scene, "diffgrasp", None)
