@@ -35,6 +35,17 @@ VARIANTS = {
     "fast, 20 steps": dict(options={"steps": 20}),
     "fast, 100 steps": dict(options={"steps": 100}),
     "fast, DDIM eta 0": dict(options={"eta": 0.0}),
+    "fast, anchor first": dict(options={"guide_gs_anchor": "first"}),
+    "fast, anchor mean": dict(options={"guide_gs_anchor": "mean"}),
+    "fast, anchor mean, smooth 30": dict(options={"guide_gs_anchor": "mean", "guide_smooth_weight": 30.0}),
+    "fast, anchor mean, smooth 300": dict(options={"guide_gs_anchor": "mean", "guide_smooth_weight": 300.0}),
+    "fast, anchor mean, G_GS moves the root": dict(options={"guide_gs_anchor": "mean", "guide_gs_root": True}),
+    "fast, anchor mean, lr 1e-3, 60 it": dict(options={"guide_gs_anchor": "mean", "guide_gs_lr": 1e-3, "guide_ho_lr": 1e-3,
+                                                        "guide_feet_lr": 1e-3, "guide_gs_iters": 60, "guide_ho_iters": 60,
+                                                        "guide_feet_iters": 60}),
+    "fast, anchor mean, smooth 30, blend 5": dict(options={"guide_gs_anchor": "mean", "guide_smooth_weight": 30.0,
+                                                             "blend_frames": 5}),
+    "fast, no guidance, blend 5": dict(guidance=False, options={"blend_frames": 5}),
     "fast, body betas0 +2 (tall)": dict(betas=(2.0,) + (0.0,) * 9),
     "fast, body betas0 -2 (short)": dict(betas=(-2.0,) + (0.0,) * 9),
     "fast, no guidance, betas0 +2": dict(guidance=False, betas=(2.0,) + (0.0,) * 9),
@@ -44,7 +55,7 @@ SHOW = ("contact_f1", "hands_jpe", "mpjpe", "collision_pct", "contact_dist", "fo
         "support_ratio", "in_grasp_sliding_mm_s", "floor_penetration_mm", "seconds_per_10s")
 
 
-def seams(model: str, data: str, n: int = 3) -> dict:
+def seams(model: str, data: str, n: int = 3, guidance: bool = True, options: dict | None = None) -> dict:
     """Seam smoothness on long generated clips (15 Hz): speed/acceleration at the first free frame
     of each window over the clip's 95th percentile (<= 1 means no visible seam)."""
     import torch
@@ -63,7 +74,8 @@ def seams(model: str, data: str, n: int = 3) -> dict:
         g = load_object(idx.object_path(c.object_id))
         M = np.tile(np.eye(4), (c.frames, 1, 1))
         M[:, :3, :3], M[:, :3, 3] = c.obj_rot, c.obj_transl
-        m = generate(GraspRequest(fps=15.0, matrices=M, mesh=g, betas=tuple(c.betas), model=model, start=_start(c, body)))
+        m = generate(GraspRequest(fps=15.0, matrices=M, mesh=g, betas=tuple(c.betas), model=model, start=_start(c, body),
+                                  guidance=guidance, options=dict(options or {})))
         with torch.no_grad():
             J = body(axis_angle_to_matrix(torch.as_tensor(m.poses.reshape(-1, 55, 3), dtype=torch.float32)),
                      torch.as_tensor(m.betas)[None], torch.as_tensor(m.trans, dtype=torch.float32)).joints.numpy()
@@ -71,12 +83,14 @@ def seams(model: str, data: str, n: int = 3) -> dict:
         a = np.linalg.norm(np.diff(J, 2, axis=0), axis=-1).mean(1) * 225
         st = window_starts(c.frames, 30, FAST.overlap)
         prev_end = [s0 + 30 for s0 in st[:-1]]
+        p95v, p95a = np.percentile(v, 95), np.percentile(a, 95)
         for s0, pe in zip(st[1:], prev_end):
-            f = pe  # the first frame sampled freely after the imposed overlap
-            if f - 1 < len(v):
-                ratios_v.append(float(v[f - 1] / np.percentile(v, 95)))
-            if f - 2 < len(a):
-                ratios_a.append(float(max(a[f - 2], a[min(f - 1, len(a) - 1)]) / np.percentile(a, 95)))
+            # the whole overlap zone: from the window's first frame to the first frame after it
+            zone_v = v[max(s0 - 1, 0):min(pe + 1, len(v))]
+            zone_a = a[max(s0 - 2, 0):min(pe + 1, len(a))]
+            ratios_v.append(float(zone_v.max() / p95v))
+            ratios_a.append(float(zone_a.max() / p95a))
+    # reference: the same ratios at non-seam positions would be about the fraction of frames over the p95
     return {"seams": len(ratios_v), "speed_ratio_max": max(ratios_v, default=0), "speed_ratio_mean": float(np.mean(ratios_v)),
             "accel_ratio_max": max(ratios_a, default=0), "accel_ratio_mean": float(np.mean(ratios_a))}
 
@@ -87,11 +101,11 @@ def main():
     ap.add_argument("--model", default=None)
     ap.add_argument("--clips", type=int, default=8)
     ap.add_argument("--split", default="test_objects")
-    ap.add_argument("--variants", default=None, help="comma-separated names (default: all)")
+    ap.add_argument("--variants", default=None, help="names separated by | (default: all)")
     ap.add_argument("--out", default=None)
     ap.add_argument("--seams", action="store_true")
     args = ap.parse_args()
-    names = args.variants.split(",") if args.variants else list(VARIANTS)
+    names = args.variants.split("|") if args.variants else list(VARIANTS)
     res = {}
     for name in names:
         kw = dict(VARIANTS[name])  # options: SamplerConfig fields, guide_* for GuidanceConfig's
@@ -103,8 +117,12 @@ def main():
     for name, r in res.items():
         print(f"| {name} | " + " | ".join(f"{r[k]:.4g}" for k in SHOW) + " |")
     if args.seams:
-        res["seams"] = seams(args.model, args.data)
-        print("seams:", res["seams"])
+        for name in names:
+            kw = VARIANTS[name]
+            if kw.get("sampler") == "paper" or "betas" in kw:
+                continue
+            res[f"seams: {name}"] = seams(args.model, args.data, guidance=kw.get("guidance", True), options=kw.get("options"))
+            print(f"seams ({name}):", res[f"seams: {name}"], flush=True)
     if args.out:
         Path(args.out).write_text(json.dumps(res, indent=1))
 

@@ -78,6 +78,8 @@ class GuidanceConfig:
     smooth_weight: float = 0.0  # second differences of the correction over time
     contact_threshold: float = 0.08  # m: wrist-to-surface distance that counts as a grasp
     contact_margin: float = 0.02  # m: G_HO's contact term pulls only vertices closer than this
+    gs_anchor: str = "first"  # the wrist's object-frame pose held in a segment: at its first frame (paper) or its mean
+    gs_root: bool = False  # G_GS may also move the root translation (the body shifts to reach; feet may skate)
     combined: bool = False  # one loop over all terms (fast) instead of three in sequence (release)
     use_gs: bool = True
     use_ho: bool = True
@@ -94,6 +96,7 @@ class GuidanceContext:
     hand_ids: dict  # {0: LongTensor (K,), 1: ...} vertex subset v_s per hand
     sole_ids: torch.Tensor  # (S,)
     known: torch.Tensor | None = None  # (B, T) bool: imposed frames (never changed)
+    pen_ids: dict | None = None  # {0: ids, 1: ids} hand-wide vertex subsample for G_HO's penetration term
     cancel: threading.Event | None = None
     _obj_split: dict = field(default=None, repr=False)
 
@@ -143,10 +146,14 @@ def _pose(ctx: GuidanceContext, x: torch.Tensor, vertex_ids: torch.Tensor | None
     return u, out
 
 
-def gs_targets(x0: torch.Tensor, ctx: GuidanceContext, contact: torch.Tensor) -> dict:
+def gs_targets(x0: torch.Tensor, ctx: GuidanceContext, contact: torch.Tensor, anchor_mode: str = "first") -> dict:
     """Targets of G_GS from the (detached) x0: wrist positions v'_k (B, T, 2, 3), global wrist
-    rotations G'_k (B, T, 2, 3, 3) and the weight (B, T, 2) (1 inside a contact segment after
-    its first frame)."""
+    rotations G'_k (B, T, 2, 3, 3) and the weight (B, T, 2). ``anchor_mode`` "first": the pose at
+    the segment's first frame is held (the paper's v'_k; weight 1 after it); "mean": the
+    segment's mean object-frame wrist position and rotation (projected to a rotation) are held
+    (weight 1 on the whole segment)."""
+    if anchor_mode not in ("first", "mean"):
+        raise ValueError(f"gs_anchor must be 'first' or 'mean', got {anchor_mode!r}")
     with torch.no_grad():
         u, out = _pose(ctx, x0)
         wrist = ctx.obj[..., None, 0:3] + u["kappa"]  # O_m + kappa
@@ -165,6 +172,25 @@ def gs_targets(x0: torch.Tensor, ctx: GuidanceContext, contact: torch.Tensor) ->
         Gt = R[:, :, None] @ Grel
         idx = torch.arange(x0.shape[1], device=x0.device)[None, :, None]
         weight = ((anchor >= 0) & (idx > anchor)).float()
+        if anchor_mode == "mean":
+            # object-frame wrist position/rotation per frame, averaged over each segment
+            loc_k = torch.einsum("btji,btkj->btki", R, wrist - t[:, :, None])  # (B, T, 2, 3)
+            rel_k = R[:, :, None].transpose(-1, -2) @ G  # (B, T, 2, 3, 3)
+            B, T = x0.shape[:2]
+            seg = torch.where(anchor >= 0, anchor, torch.full_like(anchor, T))  # segment id = its start
+            onehot = torch.nn.functional.one_hot(seg, T + 1).float()  # (B, T, 2, T+1)
+            cnt = onehot.sum(1).clamp_min(1)  # (B, 2, T+1)
+            mean_loc = torch.einsum("btks,btki->bksi", onehot, loc_k) / cnt[..., None]
+            mean_rel = torch.einsum("btks,btkij->bksij", onehot, rel_k) / cnt[..., None, None]
+            U, _, Vh = torch.linalg.svd(mean_rel)
+            mean_rel = U @ Vh
+            b_ = torch.arange(B, device=x0.device)[:, None, None]
+            h_ = torch.arange(2, device=x0.device)[None, None, :]
+            loc = mean_loc[b_, h_, seg]  # (B, T, 2, 3)
+            rel = mean_rel[b_, h_, seg]
+            target = torch.einsum("btij,btkj->btki", R, loc) + t[:, :, None]
+            Gt = R[:, :, None] @ rel
+            weight = (anchor >= 0).float()
     return {"pos": target, "rot": Gt, "w": weight}
 
 
@@ -178,13 +204,18 @@ def loss_gs(x: torch.Tensor, ctx: GuidanceContext, tg: dict, rot_weight: float, 
     return (tg["w"] * e).sum() / tg["w"].sum().clamp_min(1.0)
 
 
-def loss_ho(d: torch.Tensor, tau: torch.Tensor, lambda_ho: float, margin: float) -> torch.Tensor:
-    """d (B, T, K) signed distances of one hand's v_s, tau (B, T) its contact -> penetration +
-    lambda_ho * contact (vertices within ``margin`` pulled onto the surface)."""
+def loss_ho(d: torch.Tensor, tau: torch.Tensor, lambda_ho: float, margin: float, k_contact: int | None = None,
+            near: torch.Tensor | None = None) -> torch.Tensor:
+    """d (B, T, K) signed distances of one hand's vertices, the first ``k_contact`` being v_s;
+    tau (B, T) its contact; near (B, T) frames where the hand is close to the object ->
+    penetration (every vertex, frames ``near``) + lambda_ho * contact (v_s vertices within
+    ``margin`` pulled onto the surface, frames in contact)."""
+    k = d.shape[-1] if k_contact is None else k_contact
+    near = tau if near is None else near
     pen = torch.relu(-d).sum(-1)
-    near = (d < margin).float()
-    con = (near * d.abs()).sum(-1)
-    return (tau * (pen + lambda_ho * con)).sum() / tau.sum().clamp_min(1.0)
+    close = (d[..., :k] < margin).float()
+    con = (close * d[..., :k].abs()).sum(-1)
+    return (near * pen).sum() / near.sum().clamp_min(1.0) + lambda_ho * (tau * con).sum() / tau.sum().clamp_min(1.0)
 
 
 def loss_feet(z: torch.Tensor) -> torch.Tensor:
@@ -237,44 +268,64 @@ def guide(x0: torch.Tensor, ctx: GuidanceContext, cfg: GuidanceConfig) -> tuple[
     contact = wrist_contact(x0, ctx, cfg.contact_threshold)  # from the model's prediction, fixed
     tau = contact.float()
     report = {"contact_frames": tau.sum((0, 1)).tolist()}
-    tg = gs_targets(x0, ctx, contact) if cfg.use_gs else None
+    tg = gs_targets(x0, ctx, contact, cfg.gs_anchor) if cfg.use_gs else None
     feet_ids = below_floor_ids(ctx, x0) if cfg.use_feet else None
-    hands = [h for h in (0, 1) if cfg.use_ho and bool(contact[..., h].any())]
+    # G_HO's vertices per hand: v_s first, then a hand-wide subsample for penetration
+    ho_vids = {h: ctx.hand_ids[h] if ctx.pen_ids is None else torch.cat([ctx.hand_ids[h], ctx.pen_ids[h]])
+               for h in (0, 1)}
+    near = {}
+    if cfg.use_ho:
+        with torch.no_grad():
+            _, o = _pose(ctx, x0, torch.cat([ho_vids[0], ho_vids[1]]))
+            d0 = ctx.sdf_world(o.vertices)
+            n0 = len(ho_vids[0])
+            near = {0: (d0[..., :n0].min(-1).values < 0.03).float(), 1: (d0[..., n0:].min(-1).values < 0.03).float()}
+    hands = [h for h in (0, 1) if cfg.use_ho and (bool(contact[..., h].any()) or bool(near[h].any()))]
 
     def ho_term(x, h, out=None, offset=0):
         if out is None:
-            _, out = _pose(ctx, x, ctx.hand_ids[h])
+            _, out = _pose(ctx, x, ho_vids[h])
             v = out.vertices
         else:
-            v = out.vertices[:, :, offset:offset + len(ctx.hand_ids[h])]
-        return loss_ho(ctx.sdf_world(v), tau[..., h], cfg.lambda_ho, cfg.contact_margin)
+            v = out.vertices[:, :, offset:offset + len(ho_vids[h])]
+        return loss_ho(ctx.sdf_world(v), tau[..., h], cfg.lambda_ho, cfg.contact_margin, len(ctx.hand_ids[h]),
+                       torch.maximum(near[h], tau[..., h]))
 
     if cfg.combined:
-        ids = [ctx.hand_ids[h] for h in hands] + ([feet_ids] if feet_ids is not None else [])
-        cat = torch.cat(ids) if ids else None
-        dims = set(GS_DIMS if tg is not None else []) | set(FEET_DIMS if feet_ids is not None else [])
-        for h in hands:
-            dims |= set(HO_DIMS[h])
+        # one loop, one backward; each term's gradient reaches only its own parameters (as when
+        # they run one after the other): term-specific views of x that stop the rest's gradient
+        m_gs = dim_mask(GS_DIMS + (FEET_DIMS if cfg.gs_root else []), dev) if tg is not None else None
+        m_ft = dim_mask(FEET_DIMS, dev) if feet_ids is not None else None
+        m_ho = dim_mask(sorted({d for h in hands for d in HO_DIMS[h]}), dev) if hands else None
+        ho_ids = torch.cat([ho_vids[h] for h in hands]) if hands else None
+        dims = torch.zeros(MOTION_DIM, device=dev)
+        for m in (m_gs, m_ft, m_ho):
+            if m is not None:
+                dims = torch.maximum(dims, m)
         iters = max(cfg.gs_iters if tg is not None else 0, cfg.ho_iters if hands else 0,
                     cfg.feet_iters if feet_ids is not None else 0)
         lr = max(cfg.gs_lr, cfg.ho_lr, cfg.feet_lr)
 
+        def view(x, m):
+            return x.detach() + (x - x.detach()) * m
+
         def total(x):
-            _, out = _pose(ctx, x, cat)
             loss = x.new_zeros(())
             if tg is not None:
-                loss = loss + loss_gs(x, ctx, tg, cfg.gs_rot_weight, out=out)
-            off = 0
-            for h in hands:
-                loss = loss + ho_term(x, h, out, off)
-                off += len(ctx.hand_ids[h])
+                loss = loss + loss_gs(view(x, m_gs), ctx, tg, cfg.gs_rot_weight)
+            if hands:
+                _, out = _pose(ctx, view(x, m_ho), ho_ids)
+                off = 0
+                for h in hands:
+                    loss = loss + ho_term(x, h, out, off)
+                    off += len(ho_vids[h])
             if feet_ids is not None:
-                loss = loss + loss_feet(out.vertices[:, :, off:, 2])
+                loss = loss + loss_feet(_pose(ctx, view(x, m_ft), feet_ids)[1].vertices[..., 2])
             return loss
 
         with torch.no_grad():
             report["before"] = float(total(x0))
-        x = _optimise(x0, dim_mask(sorted(dims), dev), free, iters, lr, total, cfg.smooth_weight, ctx.cancel)
+        x = _optimise(x0, dims, free, iters, lr, total, cfg.smooth_weight, ctx.cancel)
         with torch.no_grad():
             report["after"] = float(total(x))
         return x, report

@@ -26,6 +26,8 @@ from .geometry import ObjectGeometry, SDFGrid, bps_encode
 from .guidance import GuidanceConfig, GuidanceContext, check_cancel, guide
 from .representation import (MOTION_DIM, WRISTS, CanonicalFrame, identity_condition, object_condition, pack_motion,
                              unpack_motion)
+from .data.clips import _slerp
+from .rotations import matrix_to_quaternion, quaternion_to_matrix
 from .scheduler import DDPMScheduler
 
 FPS = 15.0
@@ -46,7 +48,8 @@ class SamplerConfig:
     reguide_last: bool = False
     bf16: bool = True  # a bfloat16 copy of the network for sampling (guidance stays float32)
     cache_kv: bool = True  # cross-attention keys/values of the conditions computed once per window
-    overlap: int = 10  # frames imposed from the previous window in long clips
+    overlap: int = 10  # frames shared with the previous window in long clips
+    blend_frames: int = 0  # of those, the last ones are sampled freely and cross-faded (0: all imposed)
     guide: GuidanceConfig = GuidanceConfig()
 
     def replace(self, **kw) -> "SamplerConfig":
@@ -60,11 +63,14 @@ class SamplerConfig:
 PAPER = SamplerConfig(name="paper", steps=1000, eta=1.0, guide_at=50, blend=True, bf16=False,
                       guide=GuidanceConfig(gs_iters=100, gs_lr=1e-4, ho_iters=100, ho_lr=1e-4, feet_iters=50,
                                            feet_lr=1e-4, combined=False))
-# Chosen by measurement (docs/SAMPLING.md): 50 respaced steps, a bf16 network, one combined
-# guidance loop at larger rates on vertex subsets.
+# Chosen by measurement (docs/SAMPLING.md): 50 respaced steps, a bf16 network with cached
+# cross-attention keys/values, one combined guidance loop (each term on its own parameters) at a
+# larger rate on vertex subsets, the grasp held at its segment-mean pose, and long-clip windows
+# whose last 5 overlap frames are sampled freely and cross-faded.
 FAST = SamplerConfig(name="fast", steps=50, eta=1.0, guide_at=50, blend=True, bf16=True, reguide_last=False,
+                     blend_frames=5,
                      guide=GuidanceConfig(gs_iters=30, gs_lr=3e-3, ho_iters=30, ho_lr=3e-3, feet_iters=30, feet_lr=3e-3,
-                                          lambda_ho=1.0, smooth_weight=1.0, combined=True))
+                                          lambda_ho=1.0, smooth_weight=30.0, combined=True, gs_anchor="mean"))
 SAMPLERS = {"fast": FAST, "paper": PAPER}
 
 
@@ -193,22 +199,35 @@ class Sampler:
                     kap = jts[:, list(WRISTS)] - W[b, :n_known, None, 0:3]
                     known_x[b, :n_known] = pack_motion(tr, rm, kap)
                 known = torch.zeros(C, T, dtype=torch.bool)
-                known[:, :n_known] = True
+                known[:, :max(1, n_known - cfg.blend_frames)] = True
             timings["conditions"] += time.perf_counter() - t0
             ctx = GuidanceContext(scene.body, betas, W, scene.sdf, scene.hand_ids,
-                                  scene.body.vertex_set("soles"), known=known, cancel=cancel)
+                                  scene.body.vertex_set("soles"), known=known, cancel=cancel,
+                                  pen_ids={h: scene.body.vertex_set(n)[::4] for h, n in
+                                           ((0, "left_hand"), (1, "right_hand"))})
             x0, rep = self._window(ctx, obj_n, bps_n, ident, gens, known, known_x, timings, tick, cancel)
             reports.append(rep)
             u = unpack_motion(x0)
+            n_imp = int(known[0].sum()) if known is not None else 0
             for b, cf in enumerate(frames):
                 inv = cf.inverse()
                 go, tr = inv.body(u["rotmats"][b, :, 0], u["transl"][b], J0)
-                new = slice(s + n_known, s + T)
-                out_tr[b, new] = tr[n_known:]
-                out_rm[b, new, 0] = go[n_known:]
-                out_rm[b, new, 1:] = u["rotmats"][b, n_known:, 1:]
+                rm_w = torch.cat([go[:, None], u["rotmats"][b, :, 1:]], 1)
                 R = inv.rotations(torch.eye(3))  # kappa is a world offset: rotate it back
-                out_kappa[b, new] = u["kappa"][b, n_known:] @ R.T
+                kap_w = u["kappa"][b] @ R.T
+                if n_known > n_imp:  # cross-fade the freely sampled part of the overlap
+                    j = torch.arange(n_imp, n_known)
+                    w = ((j - n_imp + 1).float() / (n_known - n_imp + 1))
+                    sl_o = slice(s + n_imp, s + n_known)
+                    q0 = matrix_to_quaternion(out_rm[b, sl_o])
+                    q1 = matrix_to_quaternion(rm_w[n_imp:n_known])
+                    rm_w[n_imp:n_known] = quaternion_to_matrix(_slerp(q0, q1, w[:, None, None]))
+                    tr[n_imp:n_known] = out_tr[b, sl_o] * (1 - w[:, None]) + tr[n_imp:n_known] * w[:, None]
+                    kap_w[n_imp:n_known] = out_kappa[b, sl_o] * (1 - w[:, None, None]) + kap_w[n_imp:n_known] * w[:, None, None]
+                new = slice(s + n_imp, s + T)
+                out_tr[b, new] = tr[n_imp:]
+                out_rm[b, new] = rm_w[n_imp:]
+                out_kappa[b, new] = kap_w[n_imp:]
             done_to = s + T
         keep = slice(0, L)
         return SampleResult(out_tr[:, keep], out_rm[:, keep], out_kappa[:, keep], list(seeds), timings, reports)

@@ -223,7 +223,7 @@ def test_inpainting_imposes_the_overlap(tiny_model, box):
     assert len(calls) >= 3 and calls[0][0] is None
     for known, known_x, out in calls[1:]:
         n = int(known[0].sum())
-        assert n >= FAST.overlap and torch.allclose(out[:, :n], known_x[:, :n])
+        assert n >= max(1, FAST.overlap - FAST.blend_frames) and torch.allclose(out[:, :n], known_x[:, :n])
 
 
 def test_cancel_stops_generation(tiny_model, box):
