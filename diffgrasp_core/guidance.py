@@ -61,6 +61,8 @@ def dim_mask(dims, device=None) -> torch.Tensor:
 GS_DIMS = joint_dims([J[n] for n in UPPER_BODY]) + list(range(KAPPA.start, KAPPA.stop))
 FEET_DIMS = list(range(TRANSL.start, TRANSL.stop))
 HO_DIMS = {h: joint_dims(ids) for h, ids in HAND_PARAMS.items()}
+ARM_DIMS = {0: joint_dims([J["left_collar"], J["left_shoulder"], J["left_elbow"]]),
+            1: joint_dims([J["right_collar"], J["right_shoulder"], J["right_elbow"]])}
 
 
 @dataclass(frozen=True)
@@ -80,6 +82,7 @@ class GuidanceConfig:
     contact_margin: float = 0.02  # m: G_HO's contact term pulls only vertices closer than this
     gs_anchor: str = "first"  # the wrist's object-frame pose held in a segment: at its first frame (paper) or its mean
     gs_root: bool = False  # G_GS may also move the root translation (the body shifts to reach; feet may skate)
+    ho_arm: bool = False  # G_HO may also move the contact hand's arm (collar, shoulder, elbow), not only the hand
     combined: bool = False  # one loop over all terms (fast) instead of three in sequence (release)
     use_gs: bool = True
     use_ho: bool = True
@@ -296,7 +299,8 @@ def guide(x0: torch.Tensor, ctx: GuidanceContext, cfg: GuidanceConfig) -> tuple[
         # they run one after the other): term-specific views of x that stop the rest's gradient
         m_gs = dim_mask(GS_DIMS + (FEET_DIMS if cfg.gs_root else []), dev) if tg is not None else None
         m_ft = dim_mask(FEET_DIMS, dev) if feet_ids is not None else None
-        m_ho = dim_mask(sorted({d for h in hands for d in HO_DIMS[h]}), dev) if hands else None
+        ho_dims = {d for h in hands for d in HO_DIMS[h] + (ARM_DIMS[h] if cfg.ho_arm else [])}
+        m_ho = dim_mask(sorted(ho_dims), dev) if hands else None
         ho_ids = torch.cat([ho_vids[h] for h in hands]) if hands else None
         dims = torch.zeros(MOTION_DIM, device=dev)
         for m in (m_gs, m_ft, m_ho):
@@ -349,6 +353,7 @@ def guide(x0: torch.Tensor, ctx: GuidanceContext, cfg: GuidanceConfig) -> tuple[
     for h in hands:
         fn = lambda y, h=h: ho_term(y, h)  # noqa: E731
         report[f"ho{h}"] = [value(fn, x)]
-        x = _optimise(x, dim_mask(HO_DIMS[h], dev), free, cfg.ho_iters, cfg.ho_lr, fn, cfg.smooth_weight, ctx.cancel)
+        dims = HO_DIMS[h] + (ARM_DIMS[h] if cfg.ho_arm else [])
+        x = _optimise(x, dim_mask(dims, dev), free, cfg.ho_iters, cfg.ho_lr, fn, cfg.smooth_weight, ctx.cancel)
         report[f"ho{h}"].append(value(fn, x))
     return x, report
