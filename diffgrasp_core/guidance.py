@@ -61,6 +61,7 @@ def dim_mask(dims, device=None) -> torch.Tensor:
 GS_DIMS = joint_dims([J[n] for n in UPPER_BODY]) + list(range(KAPPA.start, KAPPA.stop))
 FEET_DIMS = list(range(TRANSL.start, TRANSL.stop))
 HO_DIMS = {h: joint_dims(ids) for h, ids in HAND_PARAMS.items()}
+FINGER_DIMS = joint_dims(fmt.LEFT_HAND_JOINTS + fmt.RIGHT_HAND_JOINTS)
 ARM_DIMS = {0: joint_dims([J["left_collar"], J["left_shoulder"], J["left_elbow"]]),
             1: joint_dims([J["right_collar"], J["right_shoulder"], J["right_elbow"]])}
 
@@ -83,6 +84,7 @@ class GuidanceConfig:
     gs_anchor: str = "first"  # the wrist's object-frame pose held in a segment: at its first frame (paper) or its mean
     gs_root: bool = False  # G_GS may also move the root translation (the body shifts to reach; feet may skate)
     ho_arm: bool = False  # G_HO may also move the contact hand's arm (collar, shoulder, elbow), not only the hand
+    gs_fingers: float = 0.0  # weight of holding the fingers' pose too within a contact segment (0: wrist only, paper)
     combined: bool = False  # one loop over all terms (fast) instead of three in sequence (release)
     use_gs: bool = True
     use_ho: bool = True
@@ -173,6 +175,8 @@ def gs_targets(x0: torch.Tensor, ctx: GuidanceContext, contact: torch.Tensor, an
         target = torch.einsum("btij,btkj->btki", R, local) + t[:, :, None]
         Grel = Ri.transpose(-1, -2) @ Gi
         Gt = R[:, :, None] @ Grel
+        F = torch.stack([u["rotmats"][:, :, list(fmt.LEFT_HAND_JOINTS)], u["rotmats"][:, :, list(fmt.RIGHT_HAND_JOINTS)]], 2)
+        Ft = F[bidx, a, torch.arange(2, device=x0.device)]  # (B, T, 2, 15, 3, 3) the anchor frame's hand shape
         idx = torch.arange(x0.shape[1], device=x0.device)[None, :, None]
         weight = ((anchor >= 0) & (idx > anchor)).float()
         if anchor_mode == "mean":
@@ -187,23 +191,31 @@ def gs_targets(x0: torch.Tensor, ctx: GuidanceContext, contact: torch.Tensor, an
             mean_rel = torch.einsum("btks,btkij->bksij", onehot, rel_k) / cnt[..., None, None]
             U, _, Vh = torch.linalg.svd(mean_rel)
             mean_rel = U @ Vh
+            mean_f = torch.einsum("btks,btkjxy->bksjxy", onehot, F) / cnt[..., None, None, None]
+            U, _, Vh = torch.linalg.svd(mean_f)
+            mean_f = U @ Vh
             b_ = torch.arange(B, device=x0.device)[:, None, None]
             h_ = torch.arange(2, device=x0.device)[None, None, :]
             loc = mean_loc[b_, h_, seg]  # (B, T, 2, 3)
             rel = mean_rel[b_, h_, seg]
+            Ft = mean_f[b_, h_, seg]
             target = torch.einsum("btij,btkj->btki", R, loc) + t[:, :, None]
             Gt = R[:, :, None] @ rel
             weight = (anchor >= 0).float()
-    return {"pos": target, "rot": Gt, "w": weight}
+    return {"pos": target, "rot": Gt, "w": weight, "fingers": Ft}
 
 
-def loss_gs(x: torch.Tensor, ctx: GuidanceContext, tg: dict, rot_weight: float, out=None) -> torch.Tensor:
+def loss_gs(x: torch.Tensor, ctx: GuidanceContext, tg: dict, rot_weight: float, out=None,
+            finger_weight: float = 0.0) -> torch.Tensor:
     u, out = (unpack_motion(x), out) if out is not None else _pose(ctx, x)
     wrist_fk = out.joints[:, :, [fmt.LEFT_WRIST, fmt.RIGHT_WRIST]]
     wrist_k = ctx.obj[..., None, 0:3] + u["kappa"]
     G = out.transforms[:, :, [fmt.LEFT_WRIST, fmt.RIGHT_WRIST], :3, :3]
     e = ((wrist_fk - tg["pos"]) ** 2).sum(-1) + ((wrist_k - tg["pos"]) ** 2).sum(-1) \
         + rot_weight * ((G - tg["rot"]) ** 2).sum((-1, -2))
+    if finger_weight > 0:  # the hand keeps its shape too while it holds (our extension)
+        F = torch.stack([u["rotmats"][:, :, list(fmt.LEFT_HAND_JOINTS)], u["rotmats"][:, :, list(fmt.RIGHT_HAND_JOINTS)]], 2)
+        e = e + finger_weight * ((F - tg["fingers"]) ** 2).sum((-1, -2, -3))
     return (tg["w"] * e).sum() / tg["w"].sum().clamp_min(1.0)
 
 
@@ -297,7 +309,8 @@ def guide(x0: torch.Tensor, ctx: GuidanceContext, cfg: GuidanceConfig) -> tuple[
     if cfg.combined:
         # one loop, one backward; each term's gradient reaches only its own parameters (as when
         # they run one after the other): term-specific views of x that stop the rest's gradient
-        m_gs = dim_mask(GS_DIMS + (FEET_DIMS if cfg.gs_root else []), dev) if tg is not None else None
+        gs_dims = GS_DIMS + (FEET_DIMS if cfg.gs_root else []) + (FINGER_DIMS if cfg.gs_fingers > 0 else [])
+        m_gs = dim_mask(gs_dims, dev) if tg is not None else None
         m_ft = dim_mask(FEET_DIMS, dev) if feet_ids is not None else None
         ho_dims = {d for h in hands for d in HO_DIMS[h] + (ARM_DIMS[h] if cfg.ho_arm else [])}
         m_ho = dim_mask(sorted(ho_dims), dev) if hands else None
@@ -316,7 +329,7 @@ def guide(x0: torch.Tensor, ctx: GuidanceContext, cfg: GuidanceConfig) -> tuple[
         def total(x):
             loss = x.new_zeros(())
             if tg is not None:
-                loss = loss + loss_gs(view(x, m_gs), ctx, tg, cfg.gs_rot_weight)
+                loss = loss + loss_gs(view(x, m_gs), ctx, tg, cfg.gs_rot_weight, finger_weight=cfg.gs_fingers)
             if hands:
                 _, out = _pose(ctx, view(x, m_ho), ho_ids)
                 off = 0
@@ -341,9 +354,9 @@ def guide(x0: torch.Tensor, ctx: GuidanceContext, cfg: GuidanceConfig) -> tuple[
             return float(fn(y))
 
     if tg is not None:
-        fn = lambda y: loss_gs(y, ctx, tg, cfg.gs_rot_weight)  # noqa: E731
+        fn = lambda y: loss_gs(y, ctx, tg, cfg.gs_rot_weight, finger_weight=cfg.gs_fingers)  # noqa: E731
         report["gs"] = [value(fn, x)]
-        x = _optimise(x, dim_mask(GS_DIMS, dev), free, cfg.gs_iters, cfg.gs_lr, fn, cfg.smooth_weight, ctx.cancel)
+        x = _optimise(x, dim_mask(GS_DIMS + (FINGER_DIMS if cfg.gs_fingers > 0 else []), dev), free, cfg.gs_iters, cfg.gs_lr, fn, cfg.smooth_weight, ctx.cancel)
         report["gs"].append(value(fn, x))
     if feet_ids is not None:
         fn = lambda y: loss_feet(_pose(ctx, y, feet_ids)[1].vertices[..., 2])  # noqa: E731

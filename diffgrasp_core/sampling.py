@@ -65,12 +65,14 @@ PAPER = SamplerConfig(name="paper", steps=1000, eta=1.0, guide_at=50, blend=True
                                            feet_lr=1e-4, combined=False))
 # Chosen by measurement (docs/SAMPLING.md): 50 respaced steps, a bf16 network with cached
 # cross-attention keys/values, one combined guidance loop (each term on its own parameters) at a
-# larger rate on vertex subsets, the grasp held at its segment-mean pose, and long-clip windows
-# whose last 5 overlap frames are sampled freely and cross-faded.
+# larger rate on vertex subsets, the grasp (wrist and hand shape) held at its segment-mean pose,
+# G_HO free to move the contact arm, and long-clip windows whose last 5 overlap frames are
+# sampled freely and cross-faded.
 FAST = SamplerConfig(name="fast", steps=50, eta=1.0, guide_at=50, blend=True, bf16=True, reguide_last=False,
                      blend_frames=5,
                      guide=GuidanceConfig(gs_iters=30, gs_lr=3e-3, ho_iters=30, ho_lr=3e-3, feet_iters=30, feet_lr=3e-3,
-                                          lambda_ho=1.0, smooth_weight=30.0, combined=True, gs_anchor="mean"))
+                                          lambda_ho=1.0, smooth_weight=30.0, combined=True, gs_anchor="mean",
+                                          ho_arm=True, gs_fingers=10.0))
 SAMPLERS = {"fast": FAST, "paper": PAPER}
 
 
