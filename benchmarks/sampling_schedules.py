@@ -52,6 +52,7 @@ VARIANTS = {
     "default + hand shape held (1)": dict(options={"guide_gs_fingers": 1.0}),
     "default + hand shape held (10)": dict(options={"guide_gs_fingers": 10.0}),
     "default + arm + hand shape held (10)": dict(options={"guide_gs_fingers": 10.0, "guide_ho_arm": True}),
+    "fast, no cross-fade (all overlap imposed)": dict(options={"blend_frames": 0}),
     "fast, no guidance, blend 5": dict(guidance=False, options={"blend_frames": 5}),
     "fast, body betas0 +2 (tall)": dict(betas=(2.0,) + (0.0,) * 9),
     "fast, body betas0 -2 (short)": dict(betas=(-2.0,) + (0.0,) * 9),
