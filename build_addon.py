@@ -48,9 +48,30 @@ def stage(build_dir: Path, wheels: Path | None = None) -> Path:
             shutil.copy2(w, src / "wheels" / w.name)
         man = (src / "blender_manifest.toml").read_text()
         listed = ", ".join(f'"./wheels/{w.name}"' for w in found)
-        man = man.replace("[permissions]", f"wheels = [{listed}]\n\n[permissions]")
+        plats = sorted({p for w in found for p in wheel_platforms(w.name)})
+        if not plats:
+            raise SystemExit(f"error: no platform-specific wheel in {wheels} (names like *_x86_64.whl, *win_amd64.whl)")
+        listed_p = ", ".join(f'"{p}"' for p in plats)
+        man = man.replace("[permissions]", f"wheels = [{listed}]\nplatforms = [{listed_p}]\n\n[permissions]")
         (src / "blender_manifest.toml").write_text(man)
     return src
+
+
+def wheel_platforms(name: str) -> set[str]:
+    """Blender platform ids a wheel file (PEP 427 name) is for; empty for pure-Python wheels."""
+    tag = name[:-4].split("-")[-1]
+    out = set()
+    for t in tag.split("."):
+        if "manylinux" in t or t.startswith("linux"):
+            out.add("linux-arm64" if "aarch64" in t else "linux-x64")
+        elif t.startswith("win"):
+            out.add("windows-arm64" if "arm64" in t else "windows-x64")
+        elif t.startswith("macosx"):
+            if "arm64" in t or "universal2" in t:
+                out.add("macos-arm64")
+            if "x86_64" in t or "universal2" in t:
+                out.add("macos-x64")
+    return out
 
 
 def builder_command() -> list[str]:
@@ -80,11 +101,14 @@ def main(argv=None) -> Path:
     build = [*cmd, "build", "--source-dir", str(src), "--output-dir", str(out)]
     if args.wheels:
         build.append("--split-platforms")
-    subprocess.run(build, check=True)
+    r = subprocess.run(build)
+    if r.returncode != 0:
+        raise SystemExit(f"error: Blender's extension builder failed (exit {r.returncode}); its message is above")
     zips = sorted(out.glob("diffgrasp-*.zip"), key=lambda p: p.stat().st_mtime)
     new = [z for z in zips if z not in before] or zips[-1:]
     for z in new:
-        subprocess.run([*cmd, "validate", str(z)], check=True)
+        if subprocess.run([*cmd, "validate", str(z)]).returncode != 0:
+            raise SystemExit(f"error: {z} did not validate")
     for z in new[:-1]:
         print(f"built {z}")
     print(f"built {new[-1]}")
