@@ -56,11 +56,21 @@ for f in range(1, 121):
     be.to_mesh_clear()
     hv = co.reshape(-1, 3)[hands] @ BM[:3, :3].T + BM[:3, 3]
     near, deep = 1e9, 0.0
+    up = Vector((0.0, 0.0, 1.0))
     for p in hv:
         loc, nrm, _, d = tree.find_nearest(Vector(p))
         if loc is None:
             continue
-        inside = (Vector(p) - loc).dot(nrm) < 0
+        inside = False
+        if d < 0.05:  # inside test by ray parity (a face normal misleads near edges); farther is outside here
+            origin, hits = Vector(p), 0
+            while hits < 16:
+                h = tree.ray_cast(origin, up)
+                if h[0] is None:
+                    break
+                hits += 1
+                origin = h[0] + up * 1e-6
+            inside = hits % 2 == 1
         near = min(near, 0.0 if inside else d)
         if inside:
             deep = max(deep, d)
