@@ -253,7 +253,8 @@ def _moving_mask(R: np.ndarray, t: np.ndarray, tol_m: float = 1e-3, tol_rad: flo
 
 def choose_placement(R: np.ndarray, t: np.ndarray, centroid: np.ndarray) -> tuple[float, float, float]:
     """(x, y, heading) for the pelvis: STAND_OFF in front of the object where it first moves,
-    facing it, from the heading (of 72) that keeps the rest of the path most reachable."""
+    facing it, from the heading (of 72) that keeps the rest of the path most reachable (within
+    0.6 m, at least 0.1 m in front) and, among those, most centred before the body."""
     c = np.einsum("tij,j->ti", R, centroid) + t
     step = np.r_[0, np.linalg.norm(np.diff(c, axis=0), axis=1)]
     moving = step > 1e-4
@@ -267,7 +268,9 @@ def choose_placement(R: np.ndarray, t: np.ndarray, centroid: np.ndarray) -> tupl
         rel = path - p
         r = np.linalg.norm(rel, axis=1)
         fwd = rel @ f
-        cost = float(np.sum(np.maximum(r - 0.6, 0) ** 2) + np.sum(np.maximum(0.2 - fwd, 0) ** 2))
+        side = rel @ np.array([-f[1], f[0]])  # lateral offset: ties go to the heading that keeps the path centred
+        cost = float(np.sum(np.maximum(r - 0.6, 0) ** 2) + np.sum(np.maximum(0.1 - fwd, 0) ** 2)
+                     + 0.01 * np.mean(side ** 2))
         if best is None or cost < best[0] - 1e-9:
             best = (cost, float(p[0]), float(p[1]), float(th))
     return best[1], best[2], best[3]
