@@ -11,7 +11,6 @@ wrong and what to do.
 """
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import math
@@ -28,7 +27,8 @@ import torch
 from .body.model import BodyModel, BodyModelError, load_body_model
 from .checkpoint import CheckpointError, LoadedModel, load_model
 from .geometry import GeometryError, ObjectGeometry, SDFGrid, load_object, object_from_arrays
-from .guidance import Cancelled
+from .data.clips import _slerp
+from .guidance import check_cancel
 from .representation import CanonicalFrame, GENDER_INDEX
 from .rotations import (matrix_to_axis_angle, matrix_to_quaternion, quaternion_to_matrix)
 from .sampling import FPS, SAMPLERS, Sampler, SamplerConfig, Scene, quick_scores
@@ -145,20 +145,6 @@ def read_motion_json(path: str | Path) -> dict:
     return d
 
 
-def _slerp_q(q0: np.ndarray, q1: np.ndarray, w: np.ndarray) -> np.ndarray:
-    dot = np.sum(q0 * q1, -1, keepdims=True)
-    q1 = np.where(dot < 0, -q1, q1)
-    dot = np.clip(np.abs(dot), 0, 1)
-    th = np.arccos(dot)
-    s = np.sin(th)
-    small = s < 1e-6
-    ss = np.where(small, 1, s)
-    a = np.where(small, 1 - w, np.sin((1 - w) * th) / ss)
-    b = np.where(small, w, np.sin(w * th) / ss)
-    q = a * q0 + b * q1
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
-
-
 def interpolate_poses(rot: np.ndarray, transl: np.ndarray, src_t: np.ndarray, dst_t: np.ndarray):
     """Rigid poses at times src_t (increasing) -> at dst_t: positions linearly, rotations by
     slerp; clamped at the ends. rot (N, ..., 3, 3), transl (N, ..., 3)."""
@@ -169,10 +155,9 @@ def interpolate_poses(rot: np.ndarray, transl: np.ndarray, src_t: np.ndarray, ds
     if len(src_t) == 1:
         i0 = i1 = np.zeros_like(i0)
         w = np.zeros_like(w)
-    q = matrix_to_quaternion(torch.as_tensor(rot, dtype=torch.float64)).numpy()
-    ws = w.reshape((-1,) + (1,) * (q.ndim - 1))
-    qi = _slerp_q(q[i0], q[i1], ws)
-    R = quaternion_to_matrix(torch.as_tensor(qi)).numpy()
+    q = matrix_to_quaternion(torch.as_tensor(rot, dtype=torch.float64))
+    ws = torch.as_tensor(w).reshape((-1,) + (1,) * (q.ndim - 1))
+    R = quaternion_to_matrix(_slerp(q[i0], q[i1], ws)).numpy()
     wt = w.reshape((-1,) + (1,) * (transl.ndim - 1))
     return R, transl[i0] * (1 - wt) + transl[i1] * wt
 
@@ -431,9 +416,7 @@ def generate(req: GraspRequest, progress=None, cancel: threading.Event | None = 
     if ident_gender != gender:
         warnings.append(f"the model was trained on {', '.join(trained_genders)} bodies only: its identity input "
                         f"is set to neutral (the {gender} body is still used for skinning and guidance)")
-    check = cancel
-    if check is not None and check.is_set():
-        raise Cancelled("generation cancelled")
+    check_cancel(cancel)
     # 15 Hz
     times = (frames - frames[0]) / req.fps
     duration = float(times[-1])
@@ -483,8 +466,7 @@ def generate(req: GraspRequest, progress=None, cancel: threading.Event | None = 
     timings["rank"] = time.perf_counter() - t1
     motions = []
     for rank, i in enumerate(order):
-        if cancel is not None and cancel.is_set():
-            raise Cancelled("generation cancelled")
+        check_cancel(cancel)
         m = _to_request_frames(res, i, scene, t15, times, frames, req.fps, R, t, betas, gender, body)
         m.seed, m.score = seeds[i], scores[i]
         m.warnings = list(warnings)
@@ -524,32 +506,36 @@ def _to_request_frames(res, i, scene, t15, times, frames, fps, R, t, betas, gend
                        contact=con[near], object_poses=P, body_model=name, seed=0)
 
 
+def motion_geometry(body: BodyModel, poses: np.ndarray, trans: np.ndarray, betas: np.ndarray, geom: ObjectGeometry,
+                    obj_rot: np.ndarray, obj_transl: np.ndarray, grid: SDFGrid | None = None, fps: float = 15.0):
+    """poses (T, 55, 3) axis-angle, trans (T, 3) -> the metrics' MotionGeometry (full mesh,
+    skinned in chunks of 64 frames)."""
+    from .metrics import MotionGeometry
+    from .rotations import axis_angle_to_matrix
+
+    V, J = [], []
+    b = torch.as_tensor(betas, dtype=torch.float32)[None]
+    with torch.no_grad():
+        for s in range(0, len(poses), 64):
+            out = body(axis_angle_to_matrix(torch.as_tensor(poses[s:s + 64], dtype=torch.float32)), b,
+                       torch.as_tensor(trans[s:s + 64], dtype=torch.float32), vertices="all")
+            V.append(out.vertices.numpy())
+            J.append(out.joints.numpy())
+    hands = (body.vertex_set("left_hand").numpy(), body.vertex_set("right_hand").numpy())
+    m = MotionGeometry(np.concatenate(J), np.concatenate(V), hands, geom, np.asarray(obj_rot), np.asarray(obj_transl),
+                       fps=fps)
+    m.grid = grid
+    return m
+
+
 def motion_metrics(body: BodyModel, m: GraspMotion, geom: ObjectGeometry, sdf: SDFGrid | None = None,
                    every: int = 1) -> dict:
     """Plausibility metrics of a motion (every ``every``-th frame), exact SDF near the object."""
-    from .metrics import MotionGeometry, plausibility_metrics
-    from .rotations import axis_angle_to_matrix
+    from .metrics import plausibility_metrics
 
     sl = slice(None, None, every)
-    poses = torch.as_tensor(m.poses[sl], dtype=torch.float32).reshape(-1, 55, 3)
-    trans = torch.as_tensor(m.trans[sl], dtype=torch.float32)
-    betas = torch.as_tensor(m.betas, dtype=torch.float32)[None]
-    Vs, Js = [], []
-    with torch.no_grad():
-        for s in range(0, len(poses), 64):
-            out = body(axis_angle_to_matrix(poses[s:s + 64]), betas, trans[s:s + 64], vertices="all")
-            Vs.append(out.vertices.numpy())
-            Js.append(out.joints.numpy())
     P = m.object_poses[sl]
-    hands = (body.vertex_set("left_hand").numpy(), body.vertex_set("right_hand").numpy())
-    mg = MotionGeometry(np.concatenate(Js), np.concatenate(Vs), hands, geom, P[:, :3, :3], P[:, :3, 3],
-                        fps=m.fps / every)
-    if sdf is not None:
-        mg.grid = sdf
-    allh = np.concatenate(hands)
-    rest = np.setdiff1d(np.arange(body.num_vertices), allh)
+    mg = motion_geometry(body, m.poses[sl].reshape(-1, 55, 3), m.trans[sl], m.betas, geom, P[:, :3, :3], P[:, :3, 3],
+                         sdf, fps=m.fps / every)
+    rest = np.setdiff1d(np.arange(body.num_vertices), np.concatenate(mg.hand_ids))
     return plausibility_metrics(mg, body_ids_no_hands=rest[::8])
-
-
-def replace_request(req: GraspRequest, **kw) -> GraspRequest:
-    return dataclasses.replace(req, **kw)

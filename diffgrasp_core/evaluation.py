@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .api import GraspMotion, GraspRequest, cached_sdf, generate, get_body, interpolate_poses
+from .api import GraspMotion, GraspRequest, cached_sdf, generate, get_body, interpolate_poses, motion_geometry
 from .data.clips import Clip, read_dataset, resample_clip
 from .geometry import load_object
 from .metrics import MotionGeometry, paper_metrics, plausibility_metrics
@@ -45,21 +45,9 @@ def _start(clip: Clip, body) -> tuple[float, float, float]:
     return float(p[0]), float(p[1]), math.atan2(float(fwd[1]), float(fwd[0]))
 
 
-def geometry_of(body, poses: np.ndarray, transl: np.ndarray, betas: np.ndarray, geom, obj_rot, obj_transl,
-                grid=None) -> MotionGeometry:
-    """poses (T, 55, 3) axis-angle, transl (T, 3) -> the metrics' MotionGeometry (full mesh)."""
-    V, J = [], []
-    with torch.no_grad():
-        b = torch.as_tensor(betas, dtype=torch.float32)[None]
-        for s in range(0, len(poses), 64):
-            out = body(axis_angle_to_matrix(torch.as_tensor(poses[s:s + 64], dtype=torch.float32)), b,
-                       torch.as_tensor(transl[s:s + 64], dtype=torch.float32), vertices="all")
-            V.append(out.vertices.numpy())
-            J.append(out.joints.numpy())
-    hands = (body.vertex_set("left_hand").numpy(), body.vertex_set("right_hand").numpy())
-    m = MotionGeometry(np.concatenate(J), np.concatenate(V), hands, geom, np.asarray(obj_rot), np.asarray(obj_transl))
-    m.grid = grid
-    return m
+def geometry_of(body, poses, transl, betas, geom, obj_rot, obj_transl, grid=None) -> MotionGeometry:
+    """The metrics' MotionGeometry of a motion at 15 Hz (see api.motion_geometry)."""
+    return motion_geometry(body, poses, transl, betas, geom, obj_rot, obj_transl, grid)
 
 
 def simplified_track(clip: Clip, keys: int) -> tuple[np.ndarray, np.ndarray]:

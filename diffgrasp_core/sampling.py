@@ -13,7 +13,6 @@ Each candidate (a batch row, with its own seed) follows its own chain of windows
 from __future__ import annotations
 
 import dataclasses
-import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -275,7 +274,7 @@ class Sampler:
                 x = x0
             else:
                 noise = torch.stack([torch.randn(T, D, generator=g) for g in gens])
-                x = self._step(x0, n, prev, x, noise)
+                x = sched.step(x0, n, x, eta=cfg.eta, noise=noise)
             tick()
         timings["denoise"] += time.perf_counter() - t0
         out = st.denorm_motion(x)
@@ -287,14 +286,6 @@ class Sampler:
         if known is not None:
             out = torch.where(known[..., None], known_x, out)
         return out, report
-
-    def _step(self, x0, n, prev, x_n, noise):
-        """DDIM/DDPM step with per-candidate noise (each candidate's seed its own stream)."""
-        ab_t = float(self.sched.alpha_bar[n])
-        ab_p = float(self.sched.alpha_bar[prev])
-        eps = (x_n - math.sqrt(ab_t) * x0) / math.sqrt(1 - ab_t)
-        var = max(self.cfg.eta**2 * (1 - ab_p) / (1 - ab_t) * (1 - ab_t / ab_p), 0.0)
-        return math.sqrt(ab_p) * x0 + math.sqrt(max(1 - ab_p - var, 0.0)) * eps + math.sqrt(var) * noise
 
 
 # --- ranking candidates ---

@@ -58,8 +58,9 @@ class DDPMScheduler:
         return ts[i + 1] if i + 1 < len(ts) else -1
 
     def step(self, x0_pred: torch.Tensor, n: int, x_n: torch.Tensor, generator: torch.Generator | None = None,
-             eta: float = 1.0) -> torch.Tensor:
-        """x_n -> x_prev given the model's x0 at step n (an element of ``timesteps``)."""
+             eta: float = 1.0, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """x_n -> x_prev given the model's x0 at step n (an element of ``timesteps``); ``noise``
+        (shaped like x_n) instead of drawing from ``generator`` (e.g. one stream per candidate)."""
         prev = self.previous_timestep(n)
         ab_t = float(self.alpha_bar[n])
         ab_p = float(self.alpha_bar[prev]) if prev >= 0 else 1.0
@@ -68,7 +69,8 @@ class DDPMScheduler:
         var = max(var, 0.0)
         out = math.sqrt(ab_p) * x0_pred + math.sqrt(max(1 - ab_p - var, 0.0)) * eps
         if var > 0:
-            z = torch.randn(x_n.shape, generator=generator, dtype=x_n.dtype, device=x_n.device)
+            z = noise if noise is not None else torch.randn(x_n.shape, generator=generator, dtype=x_n.dtype,
+                                                            device=x_n.device)
             out = out + math.sqrt(var) * z
         return out
 

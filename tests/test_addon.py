@@ -14,15 +14,20 @@ from diffgrasp_core.body import smplx_format as fmt
 from .conftest import REPO
 
 
-@pytest.fixture(scope="module")
-def checks(tiny_model, tmp_path_factory):
-    pytest.importorskip("bpy")
-    tmp = tmp_path_factory.mktemp("blender")
+def built_extension(tmp):
+    """Build the extension zip under tmp; the environment for a bpy subprocess using tmp's user folders."""
     sys.path.insert(0, str(REPO))
     import build_addon
 
     zip_path = build_addon.main(["--out", str(tmp / "dist"), "--build-dir", str(tmp / "build")])
-    env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp / "user"), TMPDIR=str(tmp))
+    return zip_path, dict(os.environ, BLENDER_USER_RESOURCES=str(tmp / "user"), TMPDIR=str(tmp))
+
+
+@pytest.fixture(scope="module")
+def checks(tiny_model, tmp_path_factory):
+    pytest.importorskip("bpy")
+    tmp = tmp_path_factory.mktemp("blender")
+    zip_path, env = built_extension(tmp)
     out = tmp / "checks.json"
     r = subprocess.run([sys.executable, str(REPO / "tests" / "blender_checks.py"), str(zip_path), str(tiny_model),
                         str(out)], env=env, capture_output=True, text=True, timeout=1200)
@@ -155,10 +160,7 @@ def test_addon_enables_without_torch_and_says_so(tmp_path):
     """Blender's own Python has no torch: the add-on must still enable, name the problem and
     refuse to generate with a clear message (Install Dependencies is offered)."""
     pytest.importorskip("bpy")
-    sys.path.insert(0, str(REPO))
-    import build_addon
-
-    zip_path = build_addon.main(["--out", str(tmp_path / "dist"), "--build-dir", str(tmp_path / "build")])
+    zip_path, _ = built_extension(tmp_path)
     script = tmp_path / "notorch.py"
     script.write_text(
         "import sys\n"
@@ -194,11 +196,7 @@ def bundled_geometry(tmp_path_factory):
         pytest.skip("no bundled model")
     pytest.importorskip("bpy")
     tmp = tmp_path_factory.mktemp("geometry")
-    sys.path.insert(0, str(REPO))
-    import build_addon
-
-    zip_path = build_addon.main(["--out", str(tmp / "dist"), "--build-dir", str(tmp / "build")])
-    env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp / "user"), TMPDIR=str(tmp))
+    zip_path, env = built_extension(tmp)
     out = tmp / "geometry.json"
     r = subprocess.run([sys.executable, str(REPO / "tests" / "blender_geometry.py"), str(zip_path), str(out)],
                        env=env, capture_output=True, text=True, timeout=900)
