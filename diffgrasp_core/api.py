@@ -31,10 +31,11 @@ from .data.clips import _slerp
 from .guidance import check_cancel
 from .representation import CanonicalFrame, GENDER_INDEX
 from .rotations import (matrix_to_axis_angle, matrix_to_quaternion, quaternion_to_matrix)
-from .sampling import FPS, SAMPLERS, Sampler, SamplerConfig, Scene, quick_scores
+from .sampling import FPS, SAMPLERS, BaselineSampler, Sampler, SamplerConfig, Scene, quick_scores
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MODEL = REPO / "models" / "diffgrasp_small"
+DEFAULT_BASELINES = REPO / "models" / "baselines"  # OMOMO, -V2, -V3 (one folder per stage network)
 MAX_EXTENT, MIN_EXTENT = 2.0, 0.01  # m
 REACH = 1.0  # m: farthest horizontal pelvis-to-object distance a standing body can grasp
 STAND_OFF = 0.5  # m: pelvis-to-object distance at the first grasp (the training data's)
@@ -71,6 +72,7 @@ class GraspRequest:
     seed: int = 0
     name: str = "object"  # for messages
     options: dict = field(default_factory=dict)  # further SamplerConfig fields (guide_* for guidance)
+    method: str = "diffgrasp"  # or a baseline: omomo, omomo-v2, omomo-v3 (``model`` = its folder)
 
 
 @dataclass
@@ -326,6 +328,20 @@ def get_model(path: str | Path | None = None) -> LoadedModel:
     return _MODELS[key]
 
 
+def get_baseline(path: str | Path | None, method: str) -> dict:
+    from .baselines import load_baseline
+
+    p = Path(path) if path else DEFAULT_BASELINES
+    key = (str(p.resolve()), method)
+    if key not in _MODELS:
+        try:
+            _MODELS[key] = load_baseline(p, method)
+        except CheckpointError as e:
+            hint = "" if path else " (the baselines are not in this install: train them, see docs/EVALUATION.md)"
+            raise RequestError(f"{e}{hint}") from e
+    return _MODELS[key]
+
+
 def get_body(folder: str | None, gender: str) -> BodyModel:
     key = (str(folder), gender)
     if key not in _BODIES:
@@ -407,13 +423,18 @@ def generate(req: GraspRequest, progress=None, cancel: threading.Event | None = 
     if len(b) > 10:
         raise RequestError(f"at most 10 betas, got {len(b)}")
     betas[: len(b)] = b
-    model = get_model(req.model)
+    from .baselines import METHODS
+
+    if req.method != "diffgrasp" and req.method not in METHODS:
+        raise RequestError(f"unknown method {req.method!r}: use diffgrasp or one of {', '.join(METHODS)}")
+    baseline = get_baseline(req.model, req.method) if req.method != "diffgrasp" else None
+    model = get_model(req.model) if baseline is None else next(iter(baseline.values()))
     cfg = sampler_config(req, model)
     body = get_body(req.body_model, gender)
     warnings = []
     trained_genders = model.config.get("genders", ["neutral"])
     ident_gender = gender if gender in trained_genders else "neutral"
-    if ident_gender != gender:
+    if ident_gender != gender and baseline is None:
         warnings.append(f"the model was trained on {', '.join(trained_genders)} bodies only: its identity input "
                         f"is set to neutral (the {gender} body is still used for skinning and guidance)")
     check_cancel(cancel)
@@ -453,7 +474,7 @@ def generate(req: GraspRequest, progress=None, cancel: threading.Event | None = 
                   obj_transl=torch.as_tensor(tr15, dtype=torch.float32), body=body,
                   betas=torch.as_tensor(betas), ident_gender=ident_gender,
                   start=CanonicalFrame.placement(x, y, heading), hand_ids=hand_subsets(body, model))
-    sampler = Sampler(model, cfg)
+    sampler = Sampler(model, cfg) if baseline is None else BaselineSampler(baseline, cfg)
     seeds = [req.seed + i for i in range(req.samples)]
     t1 = time.perf_counter()
     res = sampler.sample(scene, seeds, progress=lambda f, s: report(0.05 + 0.85 * f, s), cancel=cancel)

@@ -84,6 +84,9 @@ def load_model(folder: str | Path, device: str | torch.device = "cpu") -> Loaded
         stats = NormStats.from_state_dict(st)
     except ValueError as e:
         raise CheckpointError(f"{f / 'stats.safetensors'}: {e}") from e
+    if stats.motion_mean.shape[0] != cfg.motion_dim:
+        raise CheckpointError(f"{f / 'stats.safetensors'}: motion stats of size {stats.motion_mean.shape[0]} for a "
+                              f"network with {cfg.motion_dim} outputs")
     if "bps_basis" not in st or tuple(st["bps_basis"].shape) != (cfg.n_basis, 3):
         raise CheckpointError(f"{f / 'stats.safetensors'}: bps_basis missing or not ({cfg.n_basis}, 3)")
     extra = {k: v.to(device) for k, v in st.items() if k != "bps_basis" and k not in stats.state_dict()}

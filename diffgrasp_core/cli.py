@@ -178,7 +178,7 @@ def _request_from_args(args):
         start=tuple(_parse_floats(args.start, "--start", 3)) if getattr(args, "start", None) else None,
         sampler=getattr(args, "sampler", "fast"), steps=getattr(args, "steps", None),
         guidance=not getattr(args, "no_guidance", False), samples=getattr(args, "samples", 1),
-        seed=getattr(args, "seed", 0))
+        seed=getattr(args, "seed", 0), method=getattr(args, "method", "diffgrasp"))
 
 
 def _cmd_generate(args) -> int:
@@ -327,7 +327,10 @@ def build_parser() -> argparse.ArgumentParser:
     ge.add_argument("--gender", default="neutral", help="neutral, male or female (with real SMPL-X files)")
     ge.add_argument("--betas", default=None, help="comma-separated shape coefficients (up to 10)")
     ge.add_argument("--start", default=None, help="X,Y,HEADING: pin the pelvis' start (m, m, radians from +x)")
-    ge.add_argument("--model", default=None, help="model folder (default: the bundled model)")
+    ge.add_argument("--model", default=None, help="model folder (default: the bundled model; for a baseline, "
+                    "the folder of its stage networks, default models/baselines)")
+    ge.add_argument("--method", choices=["diffgrasp", "omomo", "omomo-v2", "omomo-v3"], default="diffgrasp",
+                    help="DiffGrasp (default) or one of the paper's OMOMO baselines (no guidance)")
     ge.add_argument("--quiet", action="store_true", help="no progress bar")
     ge.set_defaults(func=_cmd_generate)
 

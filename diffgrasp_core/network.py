@@ -35,6 +35,10 @@ class NetworkConfig:
     dec_layers: int = 4
     dropout: float = 0.1
     part_pe: bool = True  # PE^p, switchable for the paper's ablation
+    # condition parts, one token per frame each: "obj" (W_t), "bps" (V_t), "ident" (S_id), and
+    # "hands" (both wrists' positions, hands_dim per frame: the OMOMO baselines' second stage)
+    conditions: tuple = ("obj", "bps", "ident")
+    hands_dim: int = 6
     max_steps: int = 1000  # diffusion steps the step embedding is built for
 
     def to_json(self) -> str:
@@ -46,6 +50,12 @@ class NetworkConfig:
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"unknown network config option(s): {', '.join(sorted(unknown))}")
+        d = dict(d)
+        if "conditions" in d:
+            d["conditions"] = tuple(d["conditions"])
+            bad = set(d["conditions"]) - set(CONDITION_PARTS)
+            if bad or not d["conditions"]:
+                raise ValueError(f"network conditions must be some of {', '.join(CONDITION_PARTS)}, got {d['conditions']}")
         return cls(**d)
 
     @classmethod
@@ -54,6 +64,8 @@ class NetworkConfig:
             raise ValueError(f"unknown preset {name!r}: use one of {', '.join(PRESETS)}")
         return dataclasses.replace(PRESETS[name], **overrides)
 
+
+CONDITION_PARTS = ("obj", "bps", "ident", "hands")
 
 PRESETS = {
     # the authors' release: d 512, 8 heads, ff 1024, 8 + 8 layers
@@ -82,10 +94,12 @@ class DiffGraspNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         c, d = cfg.cond_dim, cfg.d_model
-        self.obj_mlp = _mlp(cfg.obj_dim, c, c)
-        self.bps_mlp = nn.Sequential(nn.Linear(cfg.n_basis * 3, 2 * c), nn.SiLU(), nn.Linear(2 * c, c))
-        self.id_mlp = _mlp(cfg.id_dim, c, c)
-        self.part_pe = nn.Parameter(torch.randn(3, c) * 0.02) if cfg.part_pe else None
+        parts = cfg.conditions
+        self.obj_mlp = _mlp(cfg.obj_dim, c, c) if "obj" in parts else None
+        self.bps_mlp = nn.Sequential(nn.Linear(cfg.n_basis * 3, 2 * c), nn.SiLU(), nn.Linear(2 * c, c)) if "bps" in parts else None
+        self.id_mlp = _mlp(cfg.id_dim, c, c) if "ident" in parts else None
+        self.hands_mlp = _mlp(cfg.hands_dim, c, c) if "hands" in parts else None
+        self.part_pe = nn.Parameter(torch.randn(len(parts), c) * 0.02) if cfg.part_pe else None
         self.register_buffer("frame_pe_c", sinusoidal(torch.arange(cfg.frames), c), persistent=False)
         self.cond_proj = nn.Linear(c, d)
         enc = nn.TransformerEncoderLayer(d, cfg.heads, cfg.ff, cfg.dropout, activation="gelu", batch_first=True, norm_first=True)
@@ -98,16 +112,21 @@ class DiffGraspNet(nn.Module):
         self.out_norm = nn.LayerNorm(d)
         self.motion_out = nn.Linear(d, cfg.motion_dim)
 
-    def encode(self, obj: torch.Tensor, bps: torch.Tensor, ident: torch.Tensor) -> torch.Tensor:
-        """obj (B, T, OBJ_DIM), bps (B, T, n_basis, 3), ident (B, ID_DIM), all normalised
-        -> memory (B, 3T, d_model). Run once per sample; the denoiser reuses it every step."""
+    def encode(self, obj: torch.Tensor, bps: torch.Tensor, ident: torch.Tensor | None,
+               hands: torch.Tensor | None = None) -> torch.Tensor:
+        """obj (B, T, OBJ_DIM), bps (B, T, n_basis, 3), ident (B, ID_DIM), hands (B, T, hands_dim),
+        all normalised (those the config's ``conditions`` do not name may be None)
+        -> memory (B, P T, d_model) for P condition parts. Run once per sample; the denoiser
+        reuses it every step."""
         B, T = obj.shape[:2]
-        parts = [self.obj_mlp(obj), self.bps_mlp(bps.flatten(-2)), self.id_mlp(ident)[:, None].expand(B, T, -1)]
-        tokens = torch.stack(parts, 2)  # (B, T, 3, c)
+        make = {"obj": lambda: self.obj_mlp(obj), "bps": lambda: self.bps_mlp(bps.flatten(-2)),
+                "ident": lambda: self.id_mlp(ident)[:, None].expand(B, T, -1), "hands": lambda: self.hands_mlp(hands)}
+        parts = [make[p]() for p in self.cfg.conditions]
+        tokens = torch.stack(parts, 2)  # (B, T, P, c)
         if self.part_pe is not None:
             tokens = tokens + self.part_pe
         tokens = tokens + self.frame_pe_c[:T, None, :]
-        return self.encoder(self.cond_proj(tokens.reshape(B, T * 3, -1)))
+        return self.encoder(self.cond_proj(tokens.reshape(B, T * len(parts), -1)))
 
     def denoise(self, x_n: torch.Tensor, n: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
         """x_n (B, T, MOTION_DIM) noisy normalised motion, n (B,) diffusion steps,
@@ -144,8 +163,8 @@ class DiffGraspNet(nn.Module):
             h = h + layer._ff_block(layer.norm3(h))
         return self.motion_out(self.out_norm(h))
 
-    def forward(self, x_n, n, obj, bps, ident):
-        return self.denoise(x_n, n, self.encode(obj, bps, ident))
+    def forward(self, x_n, n, obj, bps, ident, hands=None):
+        return self.denoise(x_n, n, self.encode(obj, bps, ident, hands))
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())

@@ -103,8 +103,9 @@ class NormStats:
 
     @classmethod
     def from_state_dict(cls, d: dict[str, torch.Tensor]) -> "NormStats":
-        want = {"motion_mean": (MOTION_DIM,), "motion_std": (MOTION_DIM,), "obj_mean": (OBJ_DIM,),
-                "obj_std": (OBJ_DIM,), "bps_std": ()}
+        # the motion part's size is the network's output (MOTION_DIM, or a baseline stage's)
+        dim = tuple(d["motion_mean"].shape) if "motion_mean" in d and d["motion_mean"].dim() == 1 else (MOTION_DIM,)
+        want = {"motion_mean": dim, "motion_std": dim, "obj_mean": (OBJ_DIM,), "obj_std": (OBJ_DIM,), "bps_std": ()}
         for k, shape in want.items():
             if k not in d:
                 raise ValueError(f"normalisation stats miss {k!r}")

@@ -146,8 +146,7 @@ class Sampler:
             bps.append(torch.as_tensor(bps_encode(scene.geom, self.basis, R.numpy(), t.numpy(), workers=1)))
         W, bps = torch.stack(W).float(), torch.stack(bps).float()
         ident = identity_condition(scene.betas.numpy(), scene.ident_gender)[None].expand(len(frames), -1)
-        st = self.stats
-        return W, (st.norm_obj(W), st.norm_bps(bps), ident)
+        return W, bps, ident
 
     def sample(self, scene: Scene, seeds: list[int], progress=None, cancel: threading.Event | None = None) -> SampleResult:
         """Sample len(seeds) candidates for the whole scene. ``progress(fraction, stage)``."""
@@ -169,7 +168,7 @@ class Sampler:
         reports = []
         betas = scene.betas[None].expand(C, -1)
         per_window = len(self.sched.timesteps)
-        total_units = len(starts) * (per_window + (20 if cfg.guidance else 0))
+        total_units = len(starts) * (per_window * getattr(self, "stages", 1) + (20 if cfg.guidance else 0))
         unit = [0]
 
         def tick(k=1, stage="denoising"):
@@ -187,7 +186,7 @@ class Sampler:
                 with torch.no_grad():
                     pel = scene.body(out_rm[:, s], betas, out_tr[:, s]).joints[:, 0]
                 frames = [CanonicalFrame.facing(out_rm[b, s, 0], pel[b]) for b in range(C)]
-            W, (obj_n, bps_n, ident) = self.conditions(scene, sl, frames)
+            W, bps, ident = self.conditions(scene, sl, frames)
             known = known_x = None
             n_known = max(0, done_to - s)
             if n_known > 0:
@@ -206,7 +205,7 @@ class Sampler:
                                   scene.body.vertex_set("soles"), known=known, cancel=cancel,
                                   pen_ids={h: scene.body.vertex_set(n)[::4] for h, n in
                                            ((0, "left_hand"), (1, "right_hand"))})
-            x0, rep = self._window(ctx, obj_n, bps_n, ident, gens, known, known_x, timings, tick, cancel)
+            x0, rep = self._window(ctx, W, bps, ident, gens, known, known_x, timings, tick, cancel)
             reports.append(rep)
             u = unpack_motion(x0)
             n_imp = int(known[0].sum()) if known is not None else 0
@@ -233,20 +232,15 @@ class Sampler:
         keep = slice(0, L)
         return SampleResult(out_tr[:, keep], out_rm[:, keep], out_kappa[:, keep], list(seeds), timings, reports)
 
-    def _window(self, ctx, obj_n, bps_n, ident, gens, known, known_x, timings, tick, cancel):
-        cfg, st, sched = self.cfg, self.stats, self.sched
-        C, T = obj_n.shape[:2]
-        D = st.motion_mean.shape[0]
-        dt = self.dtype
-        t0 = time.perf_counter()
-        with torch.no_grad():
-            memory = self.net.encode(obj_n.to(dt), bps_n.to(dt), ident.to(dt))
-            kv = self.net.memory_kv(memory) if cfg.cache_kv else None
+    def _diffuse(self, net, memory, D: int, gens, known_n, known, cancel, tick, hook=None) -> torch.Tensor:
+        """One reverse diffusion of a window for C candidates: normalised x (C, T, D). ``known``
+        (C, T) frames are imposed (inpainting on x_n and x0); ``hook(n, x0) -> x0`` may change
+        the model's x0 before each scheduler step (guidance)."""
+        cfg, sched, dt = self.cfg, self.sched, self.dtype
+        C, T = memory.shape[0], self.T
+        kv = net.memory_kv(memory) if cfg.cache_kv else None
         x = torch.stack([torch.randn(T, D, generator=g) for g in gens])
-        known_n = st.norm_motion(known_x) if known_x is not None else None
         km = known[..., None] if known is not None else None
-        guided_n, report = None, {}
-        N = sched.N
         for n in sched.timesteps.tolist():
             check_cancel(cancel)
             nn_ = torch.full((C,), n, dtype=torch.long)
@@ -254,21 +248,11 @@ class Sampler:
                 noise = torch.stack([torch.randn(T, D, generator=g) for g in gens])
                 x = torch.where(km, sched.add_noise(known_n, noise, nn_), x)
             with torch.no_grad():
-                x0 = (self.net.denoise_cached(x.to(dt), nn_, kv) if kv is not None
-                      else self.net.denoise(x.to(dt), nn_, memory)).float()
+                x0 = (net.denoise_cached(x.to(dt), nn_, kv) if kv is not None else net.denoise(x.to(dt), nn_, memory)).float()
             if km is not None:
                 x0 = torch.where(km, known_n, x0)
-            if cfg.guidance and guided_n is None and n <= cfg.guide_at:
-                timings["denoise"] += time.perf_counter() - t0
-                t1 = time.perf_counter()
-                g, report = guide(st.denorm_motion(x0), ctx, cfg.guide)
-                guided_n = st.norm_motion(g)
-                timings["guidance"] += time.perf_counter() - t1
-                tick(20, "guidance")
-                t0 = time.perf_counter()
-            if guided_n is not None:
-                w = (n + 1) / N if cfg.blend else 0.0
-                x0 = w * x0 + (1 - w) * guided_n
+            if hook is not None:
+                x0 = hook(n, x0)
             prev = sched.previous_timestep(n)
             if prev < 0:
                 x = x0
@@ -276,7 +260,35 @@ class Sampler:
                 noise = torch.stack([torch.randn(T, D, generator=g) for g in gens])
                 x = sched.step(x0, n, x, eta=cfg.eta, noise=noise)
             tick()
-        timings["denoise"] += time.perf_counter() - t0
+        return x
+
+    def _window(self, ctx, W, bps, ident, gens, known, known_x, timings, tick, cancel):
+        cfg, st = self.cfg, self.stats
+        dt = self.dtype
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            memory = self.net.encode(st.norm_obj(W).to(dt), st.norm_bps(bps).to(dt), ident.to(dt))
+        known_n = st.norm_motion(known_x) if known_x is not None else None
+        state = {"guided": None, "report": {}, "t": t0}
+        N = self.sched.N
+
+        def hook(n, x0):
+            if cfg.guidance and state["guided"] is None and n <= cfg.guide_at:
+                timings["denoise"] += time.perf_counter() - state["t"]
+                t1 = time.perf_counter()
+                g, state["report"] = guide(st.denorm_motion(x0), ctx, cfg.guide)
+                state["guided"] = st.norm_motion(g)
+                timings["guidance"] += time.perf_counter() - t1
+                tick(20, "guidance")
+                state["t"] = time.perf_counter()
+            if state["guided"] is not None:
+                w = (n + 1) / N if cfg.blend else 0.0
+                x0 = w * x0 + (1 - w) * state["guided"]
+            return x0
+
+        x = self._diffuse(self.net, memory, st.motion_mean.shape[0], gens, known_n, known, cancel, tick, hook)
+        timings["denoise"] += time.perf_counter() - state["t"]
+        report = state["report"]
         out = st.denorm_motion(x)
         if cfg.guidance and cfg.reguide_last:
             t1 = time.perf_counter()
@@ -286,6 +298,49 @@ class Sampler:
         if known is not None:
             out = torch.where(known[..., None], known_x, out)
         return out, report
+
+
+class BaselineSampler(Sampler):
+    """An OMOMO baseline (baselines.METHODS) through the same windows, inpainting and scheduler:
+    its stages run one after the other in each window, each on its own network and statistics;
+    no guidance (as the paper ran them)."""
+
+    def __init__(self, models: dict, cfg: SamplerConfig = FAST):
+        first = next(iter(models.values()))
+        super().__init__(first, dataclasses.replace(cfg, guidance=False))
+        self.models = models
+        self.stages = len(models)
+        self.nets = {}
+        for name, m in models.items():
+            net = m.net.eval()
+            if cfg.bf16:
+                import copy
+
+                net = copy.deepcopy(m.net).to(torch.bfloat16).eval()
+            self.nets[name] = net
+
+    def _window(self, ctx, W, bps, ident, gens, known, known_x, timings, tick, cancel):
+        from .baselines import TASKS, assemble, norm_hands, target_of_motion
+
+        dt = self.dtype
+        t0 = time.perf_counter()
+        outs = {}
+        hands = None
+        for name, m in self.models.items():
+            st, task = m.stats, TASKS[name]
+            h_n = norm_hands(hands, st).to(dt) if "hands" in task.conditions else None
+            with torch.no_grad():
+                memory = self.nets[name].encode(st.norm_obj(W).to(dt), st.norm_bps(bps).to(dt), None, h_n)
+            known_n = st.norm_motion(target_of_motion(name, known_x, W)) if known_x is not None else None
+            x = self._diffuse(self.nets[name], memory, task.dim, gens, known_n, known, cancel, tick)
+            outs[name] = st.denorm_motion(x)
+            if name == "hands":
+                hands = outs[name]
+        out = assemble({k: v for k, v in outs.items() if k != "hands"}, W, ctx.body, ctx.betas)
+        if known is not None:
+            out = torch.where(known[..., None], known_x, out)
+        timings["denoise"] += time.perf_counter() - t0
+        return out, {"stages": list(self.models)}
 
 
 # --- ranking candidates ---

@@ -47,6 +47,8 @@ class TrainConfig:
     bps_cache: bool = True  # per-window BPS cached on local disk (.cache/diffgrasp/bps)
     bf16: bool = True  # autocast the network in bfloat16 (faster on this CPU and on GPUs); fp32 losses
     body: str | None = None  # SMPL-X folder; None = the bundled free body
+    init: str | None = None  # a released model folder to start from (its weights, stats and step count)
+    task: str = "diffgrasp"  # or a baseline stage (baselines.TASKS: hands, body, body_fingers, fingers): L_diff only
     loss: LossConfig = LossConfig()
     net_overrides: dict | None = None
 
@@ -68,13 +70,13 @@ def _to(batch: dict, device) -> dict:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
 
-def compute_stats(ds, n: int, seed: int) -> NormStats:
+def compute_stats(ds, n: int, seed: int, target=None) -> NormStats:
     rng = np.random.default_rng(seed)
     idx = rng.choice(len(ds), size=min(n, len(ds)), replace=False)
     motions, objs, bps = [], [], []
     for i in idx:
         it = ds[int(i)]
-        motions.append(it["motion"])
+        motions.append(it["motion"] if target is None else target(it))
         objs.append(it["obj"])
         bps.append(it["bps"].reshape(-1, 3)[:: 37])
     return NormStats.compute(torch.cat(motions), torch.cat(objs), torch.cat(bps))
@@ -135,6 +137,19 @@ def _contact_stats(ds, out: Path, say) -> dict:
     return st
 
 
+def _load_init(cfg: TrainConfig, ds, net_cfg):
+    """A released model to continue training from: same network settings and BPS basis required."""
+    from .checkpoint import load_model
+
+    init = load_model(cfg.init)
+    if init.net.cfg != net_cfg:
+        raise SystemExit(f"error: --init {cfg.init} holds a network with other settings than preset "
+                         f"'{cfg.preset}' ({init.net.cfg} vs {net_cfg}); pass the preset it was trained with")
+    if tuple(init.basis.shape) != tuple(ds.basis.shape) or not np.allclose(init.basis.numpy(), ds.basis, atol=1e-6):
+        raise SystemExit(f"error: --init {cfg.init} was trained with another BPS basis than this dataset's")
+    return init
+
+
 def train(cfg: TrainConfig, progress=print) -> Path:
     from .body.model import load_body_model
     from .data.dataset import WindowDataset
@@ -161,7 +176,16 @@ def train(cfg: TrainConfig, progress=print) -> Path:
         torch.distributed.barrier()
 
     body = load_body_model(cfg.body).to(device)
-    net_cfg = NetworkConfig.preset(cfg.preset, frames=cfg.window, **(cfg.net_overrides or {}))
+    task = None
+    over = dict(cfg.net_overrides or {})
+    if cfg.task != "diffgrasp":
+        from .baselines import TASKS
+
+        if cfg.task not in TASKS:
+            raise SystemExit(f"error: unknown task {cfg.task!r}: use diffgrasp or one of {', '.join(TASKS)}")
+        task = TASKS[cfg.task]
+        over.update(motion_dim=task.dim, conditions=task.conditions)
+    net_cfg = NetworkConfig.preset(cfg.preset, frames=cfg.window, **over)
     ds = WindowDataset(cfg.data, "train", window=cfg.window, stride=cfg.stride, body=load_body_model(cfg.body),
                        contact_threshold=cfg.contact_threshold, bps_cache=cfg.bps_cache)
     val = None
@@ -170,15 +194,18 @@ def train(cfg: TrainConfig, progress=print) -> Path:
                             contact_threshold=cfg.contact_threshold)
     say(f"data: {len(ds)} training windows from {len(ds.clips)} clips, {len(ds.object_ids)} objects, "
         f"{len(ds.subjects)} subjects" + (f"; {len(val)} validation windows" if val else ""))
+    init = _load_init(cfg, ds, net_cfg) if cfg.init else None
     stats_file = out / "stats.safetensors"
-    if stats_file.exists():
+    if init is not None:
+        stats = init.stats.to("cpu")
+    elif stats_file.exists():
         stats = NormStats.load(stats_file)
     else:
         t = time.time()
-        stats = compute_stats(ds, cfg.stats_windows, cfg.seed)
+        stats = compute_stats(ds, cfg.stats_windows, cfg.seed, None if task is None else task.target)
         say(f"normalisation stats from {min(cfg.stats_windows, len(ds))} windows ({time.time() - t:.1f} s)")
     stats = stats.to(device)
-    contact = _contact_stats(ds, out, say) if rank == 0 else None
+    contact = _contact_stats(ds, out, say) if rank == 0 and task is None else None
     sdf_vals, sdf_lo, sdf_hi = (t.to(device) for t in ds.sdf_bank())
     val_sdf = tuple(t.to(device) for t in val.sdf_bank()) if val else None
 
@@ -189,6 +216,10 @@ def train(cfg: TrainConfig, progress=print) -> Path:
     if ck.exists():
         step = _load_ckpt(ck, net, opt)
         say(f"resumed from {ck} at step {step}")
+    elif init is not None:
+        net.load_state_dict({k: v.float() for k, v in init.net.state_dict().items()})
+        step = int(init.config.get("steps", 0))
+        say(f"started from the model in {cfg.init} (trained {step} steps; fresh optimiser state)")
     model = torch.nn.parallel.DistributedDataParallel(net) if ws > 1 else net
     say(f"network '{cfg.preset}': {net.num_parameters() / 1e6:.2f} M parameters, device {device}, world size {ws}")
     sched = DDPMScheduler(net_cfg.max_steps)
@@ -202,6 +233,8 @@ def train(cfg: TrainConfig, progress=print) -> Path:
     autocast = cfg.bf16
 
     def loss_on(batch, sdf_bank, g=None, module=None):
+        if task is not None:
+            return task_loss(batch, g, module)
         x0 = stats.norm_motion(batch["motion"])
         B = x0.shape[0]
         n = torch.randint(0, sched.N, (B,), generator=g, device="cpu").to(device)
@@ -212,6 +245,20 @@ def train(cfg: TrainConfig, progress=print) -> Path:
         oi = batch["object_index"]
         sdf = (sdf_bank[0][oi], sdf_bank[1][oi], sdf_bank[2][oi])
         return diffgrasp_losses(x0_hat.float(), x0, batch, stats, body, sdf, cfg.loss)
+
+    def task_loss(batch, g, module):
+        from .baselines import norm_hands
+
+        x0 = stats.norm_motion(task.target(batch))
+        B = x0.shape[0]
+        n = torch.randint(0, sched.N, (B,), generator=g, device="cpu").to(device)
+        noise = torch.randn(x0.shape, generator=g, device="cpu").to(device)
+        x_n = sched.add_noise(x0, noise, n)
+        hands = norm_hands(batch["joints"][..., [20, 21], :].flatten(-2), stats) if "hands" in task.conditions else None
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
+            x0_hat = (module or model)(x_n, n, stats.norm_obj(batch["obj"]), stats.norm_bps(batch["bps"]), None, hands)
+        diff = ((x0_hat.float() - x0) ** 2).mean()
+        return {"diff": diff, "total": diff}
 
     def validate():
         net.eval()
@@ -258,10 +305,13 @@ def train(cfg: TrainConfig, progress=print) -> Path:
             acc, t_last, s_last = {}, time.time(), step
         if rank == 0 and (step % cfg.ckpt_every == 0 or step == cfg.steps):
             _save_ckpt(ck, net, opt, step, {"preset": cfg.preset})
-            save_model(out, net, stats, torch.as_tensor(ds.basis),
-                       {"train": cfg.to_dict(), "loss": dataclasses.asdict(cfg.loss), "steps": step,
-                        "genders": contact["genders"], "guidance": {"contact_threshold": contact["wrist_threshold"]}},
-                       extra={"hand_contact_rest": contact["hand_contact_rest"]})
+            if task is None:
+                save_model(out, net, stats, torch.as_tensor(ds.basis),
+                           {"train": cfg.to_dict(), "loss": dataclasses.asdict(cfg.loss), "steps": step,
+                            "genders": contact["genders"], "guidance": {"contact_threshold": contact["wrist_threshold"]}},
+                           extra={"hand_contact_rest": contact["hand_contact_rest"]})
+            else:
+                save_model(out, net, stats, torch.as_tensor(ds.basis), {"train": cfg.to_dict(), "steps": step})
     if log:
         log.close()
     if ws > 1:
@@ -280,6 +330,10 @@ def add_train_args(p) -> None:
         p.add_argument(f"--{name.replace('_', '-')}", type=typ, default=None)
     p.add_argument("--body", default=None, help="SMPL-X folder (default: the bundled free body)")
     p.add_argument("--no-bf16", action="store_true", help="train the network in float32")
+    p.add_argument("--task", default="diffgrasp", help="diffgrasp, or a baseline stage: hands, body, body_fingers, "
+                   "fingers (see baselines.py; L_diff only)")
+    p.add_argument("--init", default=None, help="continue training a released model folder (weights, stats, step count; "
+                   "new optimiser state); --steps counts from its step")
     for name in ("w_diff", "w_recon", "w_inter"):
         p.add_argument(f"--{name.replace('_', '-')}", type=float, default=None, help="loss weight (0 switches it off)")
     p.add_argument("--simple-recon", action="store_true", help="L_recon on every frame, not only hands in contact")
@@ -292,5 +346,5 @@ def config_from_args(a) -> TrainConfig:
     loss = {k: getattr(a, k) for k in ("w_diff", "w_recon", "w_inter") if getattr(a, k) is not None}
     if a.simple_recon:
         loss["contact_aware"] = False
-    return TrainConfig(data=a.data, out=a.out, preset=a.config, body=a.body, bf16=not a.no_bf16,
+    return TrainConfig(data=a.data, out=a.out, preset=a.config, body=a.body, bf16=not a.no_bf16, init=a.init, task=a.task,
                        loss=LossConfig(**loss), net_overrides={"part_pe": False} if a.no_part_pe else None, **kw)

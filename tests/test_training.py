@@ -113,6 +113,16 @@ def test_training_reduces_the_loss_and_saves_a_loadable_model(fixture_dir, tmp_p
     assert log[-1]["step"] == 175 and json.loads((out / "checkpoint" / "state.json").read_text())["step"] == 175
     with pytest.raises(SystemExit, match="other settings"):
         train(_cfg(fixture_dir, tmp_path / "run", lr=5e-4), progress=lambda *a: None)
+    # --init: a new run continues a released model (its weights, stats and step count)
+    msgs = []
+    out2 = train(_cfg(fixture_dir, tmp_path / "cont", steps=180, init=str(out)), progress=msgs.append)
+    assert any("started from the model" in m and "175 steps" in m for m in msgs), msgs
+    log2 = [json.loads(l) for l in (out2 / "train_log.jsonl").read_text().splitlines()]
+    assert log2[0]["step"] > 175 and log2[-1]["step"] == 180
+    assert log2[0]["total"] < 0.5 * log[0]["total"]  # starts where the first run was, not from scratch
+    assert torch.equal(load_model(out2).stats.motion_mean, load_model(out).stats.motion_mean)
+    with pytest.raises(SystemExit, match="other settings than preset"):
+        train(_cfg(fixture_dir, tmp_path / "cont2", steps=180, init=str(out), preset="small"), progress=lambda *a: None)
 
 
 def test_checkpoint_errors(tmp_path, fixture_dir):

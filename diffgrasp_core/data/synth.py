@@ -325,6 +325,72 @@ def _refine_two_handed(body, betas, tg, res, segment, ctxs):
     return solve_ik(body, betas, tg2, iters=60, lr=0.005, segment=segment, init=res, rot_weight=60.0)
 
 
+def hand_targets(times: np.ndarray, P: np.ndarray, grasps: dict, timing: dict, held_h: dict, wrist0: torch.Tensor,
+                 first: str, idle0: float, rng):
+    """IK targets of both hands over a clip: wrist positions/rotations (T, 2, 3) / (T, 2, 3, 3),
+    weights (T, 2) and finger poses (T, 30, 3). A hand with a grasp rests, reaches (through a
+    pre-grasp pose 8 cm back), holds the object-frame grasp on the object poses P (T, 4, 4),
+    releases and retreats by ``timing[hand]`` = (t_pre, t_grasp, t_release, retreat); its
+    fingers open, close over 0.2 s at the grasp, open at the release and relax. A hand without
+    one hangs relaxed."""
+    T = len(times)
+    wpos = torch.zeros(T, 2, 3)
+    wrot = torch.eye(3).repeat(T, 2, 1, 1)
+    ww = torch.zeros(T, 2)
+    hands_aa = np.zeros((T, 30, 3))
+    for hi, side in enumerate(("left", "right")):
+        axes = joint_axes(side)
+        relaxed = np.array([RELAXED[k] for _ in FINGERS for k in range(3)]) * rng.uniform(0.5, 0.9)
+        relaxed[12:] = np.array([0.2, 0.2, 0.2])
+        hands_aa[:, 15 * hi:15 * hi + 15] = relaxed[:, None] * axes
+        if side not in grasps:
+            continue
+        gr = grasps[side]
+        t_pre, t_grasp_h, t_release_h, retreat = timing[side]
+        hh = held_h[side]
+        G = _T(gr.R_ow, gr.t_ow)
+        W_hold = P @ G  # (T, 4, 4) wrist in the world while held
+        n_obj = gr.R_ow @ np.array([0, -1.0, 0])
+        back = _T(np.eye(3), -0.08 * n_obj + np.array([0, 0, 0.03]))  # pre-grasp: 8 cm back, 3 cm up
+        f_on, f_off = int(np.argmax(hh)), int(len(hh) - 1 - np.argmax(hh[::-1]))
+        rest_w = wrist0[0, hi].numpy()
+        idle_h = idle0 if side == first else max(idle0, t_pre - 1.0)
+        k_app = [(idle_h, rest_w), (t_pre, P[f_on] @ back @ G), (t_grasp_h, W_hold[f_on])]
+        k_ret = [(t_release_h, W_hold[f_off]), (t_release_h + 0.3, P[f_off] @ back @ G), (t_release_h + retreat, rest_w)]
+        Wt = np.zeros((T, 4, 4))
+        app = times < t_grasp_h
+        ret = times > t_release_h
+        Wt[app] = interpolate_keys(k_app, times[app])
+        Wt[hh] = W_hold[hh]
+        Wt[ret] = interpolate_keys(k_ret, times[ret])
+        wpos[:, hi] = torch.as_tensor(Wt[:, :3, 3], dtype=torch.float32)
+        wrot[:, hi] = torch.as_tensor(Wt[:, :3, :3], dtype=torch.float32)
+        wgt = np.ones(T)
+        wgt[hh] = 4.0  # held: the object will follow the reached wrist, so keep it on target
+        wgt[times < idle_h] = 0
+        wgt[times > t_release_h + retreat] = 0
+        ww[:, hi] = torch.as_tensor(wgt, dtype=torch.float32)
+        # fingers: open while reaching, close over 0.2 s at the grasp, open at release, relax after
+        open_ = np.array([0.15, 0.15, 0.1] * 4 + [-0.2, 0.1, 0.1])
+        grasp_th = np.linalg.norm(gr.fingers, axis=1) * np.sign((gr.fingers * axes).sum(1))
+        th = np.zeros((T, 15))
+        for f, tt in enumerate(times):
+            if tt < t_pre:
+                w = _minjerk((tt - idle_h) / max(t_pre - idle_h, 1e-6))
+                th[f] = relaxed * (1 - w) + open_ * w
+            elif tt < t_grasp_h - 0.2:
+                th[f] = open_
+            elif tt <= t_release_h:
+                w = _minjerk((tt - (t_grasp_h - 0.2)) / 0.2)
+                th[f] = open_ * (1 - w) + grasp_th * w
+            else:
+                w = _minjerk((tt - t_release_h) / 0.25)
+                w2 = _minjerk((tt - t_release_h - 0.25) / max(retreat - 0.25, 1e-6))
+                th[f] = (grasp_th * (1 - w) + open_ * w) * (1 - w2) + relaxed * w2
+        hands_aa[:, 15 * hi:15 * hi + 15] = th[:, :, None] * axes
+    return wpos, wrot, ww, hands_aa
+
+
 def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: dict,
                  grasp_sdfs: dict | None = None) -> tuple[dict | None, dict]:
     """Everything before the IK: scene, grasps, object trajectory, wrist targets."""
@@ -446,61 +512,7 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
     held_h = {h: (times >= tg_) & (times <= tr) for h, (_, tg_, tr, _) in timing.items()}
     held = np.any(np.stack(list(held_h.values())), 0)
 
-    # wrist targets
-    wpos = torch.zeros(T, 2, 3)
-    wrot = torch.eye(3).repeat(T, 2, 1, 1)
-    ww = torch.zeros(T, 2)
-    hands_aa = np.zeros((T, 30, 3))
-    for hi, side in enumerate(("left", "right")):
-        axes = joint_axes(side)
-        relaxed = np.array([RELAXED[k] for _ in FINGERS for k in range(3)]) * rng.uniform(0.5, 0.9)
-        relaxed[12:] = np.array([0.2, 0.2, 0.2])
-        hands_aa[:, 15 * hi:15 * hi + 15] = relaxed[:, None] * axes
-        if side not in grasps:
-            continue
-        gr = grasps[side]
-        t_pre, t_grasp_h, t_release_h, retreat = timing[side]
-        hh = held_h[side]
-        G = _T(gr.R_ow, gr.t_ow)
-        W_hold = P @ G  # (T, 4, 4) wrist in the world while held
-        n_obj = gr.R_ow @ np.array([0, -1.0, 0])
-        back = _T(np.eye(3), -0.08 * n_obj + np.array([0, 0, 0.03]))  # pre-grasp: 8 cm back, 3 cm up
-        f_on, f_off = int(np.argmax(hh)), int(len(hh) - 1 - np.argmax(hh[::-1]))
-        rest_w = wrist0[0, hi].numpy()
-        idle_h = idle0 if side == first else max(idle0, t_pre - 1.0)
-        k_app = [(idle_h, rest_w), (t_pre, P[f_on] @ back @ G), (t_grasp_h, W_hold[f_on])]
-        k_ret = [(t_release_h, W_hold[f_off]), (t_release_h + 0.3, P[f_off] @ back @ G), (t_release_h + retreat, rest_w)]
-        Wt = np.zeros((T, 4, 4))
-        app = times < t_grasp_h
-        ret = times > t_release_h
-        Wt[app] = interpolate_keys(k_app, times[app])
-        Wt[hh] = W_hold[hh]
-        Wt[ret] = interpolate_keys(k_ret, times[ret])
-        wpos[:, hi] = torch.as_tensor(Wt[:, :3, 3], dtype=torch.float32)
-        wrot[:, hi] = torch.as_tensor(Wt[:, :3, :3], dtype=torch.float32)
-        wgt = np.ones(T)
-        wgt[hh] = 4.0  # held: the object will follow the reached wrist, so keep it on target
-        wgt[times < idle_h] = 0
-        wgt[times > t_release_h + retreat] = 0
-        ww[:, hi] = torch.as_tensor(wgt, dtype=torch.float32)
-        # fingers: open while reaching, close over 0.2 s at the grasp, open at release, relax after
-        open_ = np.array([0.15, 0.15, 0.1] * 4 + [-0.2, 0.1, 0.1])
-        grasp_th = np.linalg.norm(gr.fingers, axis=1) * np.sign((gr.fingers * axes).sum(1))
-        th = np.zeros((T, 15))
-        for f, tt in enumerate(times):
-            if tt < t_pre:
-                w = _minjerk((tt - idle_h) / max(t_pre - idle_h, 1e-6))
-                th[f] = relaxed * (1 - w) + open_ * w
-            elif tt < t_grasp_h - 0.2:
-                th[f] = open_
-            elif tt <= t_release_h:
-                w = _minjerk((tt - (t_grasp_h - 0.2)) / 0.2)
-                th[f] = open_ * (1 - w) + grasp_th * w
-            else:
-                w = _minjerk((tt - t_release_h) / 0.25)
-                w2 = _minjerk((tt - t_release_h - 0.25) / max(retreat - 0.25, 1e-6))
-                th[f] = (grasp_th * (1 - w) + open_ * w) * (1 - w2) + relaxed * w2
-        hands_aa[:, 15 * hi:15 * hi + 15] = th[:, :, None] * axes
+    wpos, wrot, ww, hands_aa = hand_targets(times, P, grasps, timing, held_h, wrist0, first, idle0, rng)
     look = torch.as_tensor(P[:, :3, 3] + P[:, :3, :3] @ g.centroid, dtype=torch.float32)
     tg = IKTargets(wpos, wrot, ww, look, torch.as_tensor(hands_aa, dtype=torch.float32))
     low = torch.as_tensor(wpos[:, :, 2].min(1).values < 0.8 * height / 1.7)
