@@ -1,4 +1,5 @@
 """The evaluation report: python benchmarks/evaluation_report.py --data DIR [--model M] [--clips 12]
+    [--ablation "NAME=RUN_FOLDER" ...] [--baselines DIR]
 
 Rows (methods) x the paper's eight metrics (Table 1 layout) on both held-out splits (unseen
 objects, unseen subjects), then the plausibility metrics and the sampling time; plus the
@@ -15,21 +16,30 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from diffgrasp_core.evaluation import (PAPER_KEYS, PLAUS_KEYS, evaluate, ground_truth_plausibility,  # noqa: E402
-                                       retrieval_baseline)
+                                       retrieval_baseline, teacher_baseline)
 
 PAPER_HEAD = ("Hands JPE (cm)", "MPJPE (cm)", "MPVPE (cm)", "FS", "Coll. %", "Depth (cm)", "Contact F1", "C. dist (cm)")
 PLAUS_HEAD = ("pen. mean (mm)", "pen. p95 (mm)", "support", "sliding (mm/s)", "foot skate", "floor (mm)",
               "body-obj (mm)", "jerk (m/s^3)")
 
 
-def methods(model, paper_clips):
-    return {
+def methods(model, paper_clips, ablations=(), baselines=None):
+    rows = {
         "DiffGrasp, guidance (fast, default)": lambda d, s, n: evaluate(d, s, model=model, n_clips=n),
         "DiffGrasp, no guidance (fast)": lambda d, s, n: evaluate(d, s, model=model, n_clips=n, guidance=False),
         "DiffGrasp, guidance (paper sampler)": lambda d, s, n: evaluate(d, s, model=model, n_clips=min(n, paper_clips),
                                                                          sampler="paper"),
         "Nearest-neighbour retrieval": lambda d, s, n: retrieval_baseline(d, s, n),
+        "Teacher (the generator, given the object motion)": lambda d, s, n: teacher_baseline(d, s, n),
     }
+    for spec in ablations:  # NAME=FOLDER: an ablation model, sampled without guidance as the paper's ablation rows
+        name, folder = spec.split("=", 1)
+        rows[f"{name} (no guidance)"] = lambda d, s, n, f=folder: evaluate(d, s, model=f, n_clips=n, guidance=False)
+    if baselines:
+        for m in ("omomo", "omomo-v2", "omomo-v3"):
+            rows[m.upper()] = (lambda d, s, n, m=m: evaluate(d, s, model=baselines, n_clips=n,
+                                                                                           method=m))
+    return rows
 
 
 def table(rows: dict, keys, head) -> str:
@@ -46,13 +56,19 @@ def main():
     ap.add_argument("--model", default=None)
     ap.add_argument("--clips", type=int, default=12)
     ap.add_argument("--paper-clips", type=int, default=4, help="clips for the slow paper sampler")
+    ap.add_argument("--ablation", action="append", default=[], help="NAME=MODEL_FOLDER (repeatable)")
+    ap.add_argument("--baselines", default=None, help="the OMOMO stage networks' folder (models/baselines)")
+    ap.add_argument("--splits", default="test_objects,test_subjects")
+    ap.add_argument("--skip", action="append", default=[], help="a method row to leave out (repeatable, substring)")
     ap.add_argument("--json", default="evaluation.json")
     ap.add_argument("--md", default="evaluation.md")
     a = ap.parse_args()
     res = {}
-    for split in ("test_objects", "test_subjects"):
+    for split in a.splits.split(","):
         res[split] = {}
-        for name, fn in methods(a.model, a.paper_clips).items():
+        for name, fn in methods(a.model, a.paper_clips, a.ablation, a.baselines).items():
+            if any(k in name for k in a.skip):
+                continue
             t = time.time()
             res[split][name] = fn(a.data, split, a.clips)
             print(f"{split} | {name}: {time.time() - t:.0f} s  F1 {res[split][name]['contact_f1']:.3f}", flush=True)
@@ -69,6 +85,8 @@ def main():
     Path(a.json).write_text(json.dumps(res, indent=1))
     md = []
     for split, title in (("test_objects", "Unseen objects"), ("test_subjects", "Unseen body shapes")):
+        if split not in res:
+            continue
         rows = {k: v for k, v in res[split].items() if "contact_f1" in v}
         md += [f"### {title}: the paper's metrics (Table 1 layout)", "", table(rows, PAPER_KEYS, PAPER_HEAD), "",
                f"### {title}: plausibility and time", "",

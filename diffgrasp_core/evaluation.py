@@ -61,7 +61,7 @@ def simplified_track(clip: Clip, keys: int) -> tuple[np.ndarray, np.ndarray]:
 
 def evaluate(data: str | Path, split: str, model: str | None = None, n_clips: int | None = 12, sampler: str = "fast",
              guidance: bool = True, options: dict | None = None, simplify: int | None = None, seed: int = 0,
-             samples: int = 1, betas: tuple | None = None, progress=None) -> dict:
+             samples: int = 1, betas: tuple | None = None, progress=None, method: str = "diffgrasp") -> dict:
     """Mean metrics over the split's clips (or a seeded subset of ``n_clips``). ``betas``
     replaces the subjects' shapes (a differently proportioned body: then only the plausibility
     metrics mean something, the ground truth has another body)."""
@@ -80,7 +80,7 @@ def evaluate(data: str | Path, split: str, model: str | None = None, n_clips: in
         req = GraspRequest(fps=15.0, matrices=M, mesh=g, model=model,
                            betas=tuple(float(b) for b in (c.betas if betas is None else betas)),
                            start=_start(c, body), sampler=sampler, guidance=guidance, options=dict(options or {}),
-                           samples=samples, seed=seed + i)
+                           samples=samples, seed=seed + i, method=method)
         t0 = time.perf_counter()
         m: GraspMotion = generate(req)
         dt = time.perf_counter() - t0
@@ -192,4 +192,40 @@ def retrieval_baseline(data: str | Path, split: str, n_clips: int | None = 12, p
             progress(i + 1, n_clips, row)
     out = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
     out["clips"] = len(rows)
+    return out
+
+
+def teacher_baseline(data: str | Path, split: str, n_clips: int | None = 12, seed: int = 1, progress=None) -> dict:
+    """The generator as a method (data/teacher.py): each test clip's object trajectory, the test
+    body and its true start, another random stream; scored like ``evaluate``."""
+    from .data.teacher import teacher_motion
+
+    idx = read_dataset(data)
+    body = get_body(None, "neutral")
+    rows = []
+    clips = test_clips(data, split, n_clips)
+    failed = 0
+    for i, c in enumerate(clips):
+        g = load_object(idx.object_path(c.object_id), name=c.object_id)
+        grid = cached_sdf(g)
+        t0 = time.perf_counter()
+        try:
+            out = teacher_motion(body, c.betas, g, grid, c.obj_rot, c.obj_transl, _start(c, body), seed=seed + i)
+        except ValueError:
+            failed += 1
+            continue
+        dt = time.perf_counter() - t0
+        pred = geometry_of(body, out["poses"], out["transl"], c.betas, g, c.obj_rot, c.obj_transl, grid)
+        true = geometry_of(body, c.poses, c.transl, c.betas, g, c.obj_rot, c.obj_transl, grid)
+        row = paper_metrics(pred, true)
+        rest = np.setdiff1d(np.arange(body.num_vertices), np.concatenate(pred.hand_ids))[::8]
+        row.update(plausibility_metrics(pred, body_ids_no_hands=rest))
+        row["seconds"] = dt
+        row["seconds_per_10s"] = dt / (c.frames / 15.0) * 10
+        rows.append(row)
+        if progress:
+            progress(i + 1, len(clips), row)
+    out = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]} if rows else {}
+    out["clips"] = len(rows)
+    out["failed"] = failed
     return out

@@ -113,3 +113,14 @@ def test_cli_method(trained, box, tmp_path):  # noqa: F811
                         "--out", str(out), "--method", "omomo", "--model", str(tmp_path / "nothing"), "--quiet"],
                        cwd=REPO, capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "no 'hands' model" in r.stderr
+
+
+def test_teacher_baseline_holds_the_object(tmp_path):
+    """The generator as a method: given only the fixture clip's object motion, it grasps and
+    carries it (scored against the clip like every method)."""
+    from diffgrasp_core.evaluation import teacher_baseline
+
+    root = write_fixture_dataset(tmp_path, n_clips=1, frames=40)
+    r = teacher_baseline(root, "train", 1)
+    assert r["clips"] == 1 and r["failed"] == 0
+    assert r["support_ratio"] > 0.9 and r["contact_f1"] > 0.5 and r["hands_jpe"] < 20, r
