@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import torch
 
 from .body import smplx_format as fmt
-from .body.model import BodyModel
+from .body.model import BodyModel, BodyOutput
 from .geometry import SDFGrid, grid_sdf
 from .representation import KAPPA, MOTION_DIM, ROT, TRANSL, split_object_condition, unpack_motion
 
@@ -326,18 +326,32 @@ def guide(x0: torch.Tensor, ctx: GuidanceContext, cfg: GuidanceConfig) -> tuple[
         def view(x, m):
             return x.detach() + (x - x.detach()) * m
 
+        # G_HO and G_Feet share one skinning pass: its rotations carry G_HO's gradient mask and the
+        # translation is added afterwards, detached for G_HO's vertices and live (G_Feet's only
+        # parameter) for the feet's; the soles do not depend on G_HO's hand and arm joints, so
+        # each term still moves only its own parameters
+        pass_ids = torch.cat(([ho_ids] if hands else []) + ([feet_ids] if feet_ids is not None else [])) \
+            if (hands or feet_ids is not None) else None
+        n_ho = len(ho_ids) if hands else 0
+        m_rot = m_ho if hands else torch.zeros(MOTION_DIM, device=dev)
+
         def total(x):
             loss = x.new_zeros(())
             if tg is not None:
                 loss = loss + loss_gs(view(x, m_gs), ctx, tg, cfg.gs_rot_weight, finger_weight=cfg.gs_fingers)
-            if hands:
-                _, out = _pose(ctx, view(x, m_ho), ho_ids)
-                off = 0
-                for h in hands:
-                    loss = loss + ho_term(x, h, out, off)
-                    off += len(ho_vids[h])
-            if feet_ids is not None:
-                loss = loss + loss_feet(_pose(ctx, view(x, m_ft), feet_ids)[1].vertices[..., 2])
+            if pass_ids is not None:
+                u = unpack_motion(view(x, m_rot))
+                out = ctx.body(u["rotmats"], ctx.betas[:, None, :], None, vertices=pass_ids)
+                v = out.vertices
+                if hands:
+                    o = BodyOutput(out.joints, v[:, :, :n_ho] + u["transl"].detach()[:, :, None], out.transforms)
+                    off = 0
+                    for h in hands:
+                        loss = loss + ho_term(x, h, o, off)
+                        off += len(ho_vids[h])
+                if feet_ids is not None:
+                    tr = view(x, m_ft)[..., TRANSL]
+                    loss = loss + loss_feet(v[:, :, n_ho:, 2] + tr[:, :, None, 2])
             return loss
 
         with torch.no_grad():

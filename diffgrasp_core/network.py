@@ -72,6 +72,11 @@ PRESETS = {
     "paper": NetworkConfig(d_model=512, heads=8, ff=1024, enc_layers=8, dec_layers=8),
     # for CPU training
     "small": NetworkConfig(d_model=256, heads=4, ff=512, enc_layers=4, dec_layers=4),
+    # one stage of the OMOMO baselines (baselines.py): small with 2 + 2 layers, 4.6-4.8 M per stage;
+    # OMOMO's two stages 9.4 M, OMOMO-V3's three 14.2 M against our 7.5 M (the paper: 23.5 M and
+    # 36.2 M against 33.0 M): each stage carries the condition embedding (the BPS MLP alone is
+    # 1.7 M), so the baselines come out larger than in the paper, in their favour
+    "stage_small": NetworkConfig(d_model=256, heads=4, ff=512, enc_layers=2, dec_layers=2),
     # for tests
     "tiny": NetworkConfig(d_model=64, heads=2, ff=128, enc_layers=1, dec_layers=1, cond_dim=64, dropout=0.0),
 }

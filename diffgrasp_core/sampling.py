@@ -13,6 +13,7 @@ Each candidate (a batch row, with its own seed) follows its own chain of windows
 from __future__ import annotations
 
 import dataclasses
+import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -45,7 +46,7 @@ class SamplerConfig:
     guide_at: int = 50
     blend: bool = True
     reguide_last: bool = False
-    bf16: bool = True  # a bfloat16 copy of the network for sampling (guidance stays float32)
+    bf16: bool | None = None  # a bfloat16 copy of the network (guidance stays float32); None: where it is faster
     cache_kv: bool = True  # cross-attention keys/values of the conditions computed once per window
     overlap: int = 10  # frames shared with the previous window in long clips
     blend_frames: int = 0  # of those, the last ones are sampled freely and cross-faded (0: all imposed)
@@ -62,12 +63,13 @@ class SamplerConfig:
 PAPER = SamplerConfig(name="paper", steps=1000, eta=1.0, guide_at=50, blend=True, bf16=False,
                       guide=GuidanceConfig(gs_iters=100, gs_lr=1e-4, ho_iters=100, ho_lr=1e-4, feet_iters=50,
                                            feet_lr=1e-4, combined=False))
-# Chosen by measurement (docs/SAMPLING.md): 50 respaced steps, a bf16 network with cached
+# Chosen by measurement (docs/SAMPLING.md): 50 respaced steps, a bf16 network (where the CPU or
+# GPU runs bf16 faster than float32: see bf16_is_faster) with cached
 # cross-attention keys/values, one combined guidance loop (each term on its own parameters) at a
 # larger rate on vertex subsets, the grasp (wrist and hand shape) held at its segment-mean pose,
 # G_HO free to move the contact arm, and long-clip windows whose last 5 overlap frames are
 # sampled freely and cross-faded.
-FAST = SamplerConfig(name="fast", steps=50, eta=1.0, guide_at=50, blend=True, bf16=True, reguide_last=False,
+FAST = SamplerConfig(name="fast", steps=50, eta=1.0, guide_at=50, blend=True, bf16=None, reguide_last=False,
                      blend_frames=5,
                      guide=GuidanceConfig(gs_iters=30, gs_lr=3e-3, ho_iters=30, ho_lr=3e-3, feet_iters=30, feet_lr=3e-3,
                                           lambda_ho=1.0, smooth_weight=30.0, combined=True, gs_anchor="mean",
@@ -117,6 +119,34 @@ def window_starts(L: int, T: int, overlap: int) -> list[int]:
     return starts
 
 
+_BF16_FASTER: dict = {}
+
+
+def bf16_is_faster() -> bool:
+    """Whether this machine multiplies bfloat16 matrices faster than float32, measured once per
+    process on the network's shapes (~0.1 s): CPUs with AMX or AVX512-BF16 do (about 2x), others
+    emulate bfloat16 and run it 2-3x slower than float32. $DIFFGRASP_BF16=0/1 overrides."""
+    env = os.environ.get("DIFFGRASP_BF16")
+    if env in ("0", "1"):
+        return env == "1"
+    if "v" not in _BF16_FASTER:
+        a, w = torch.randn(4 * 90, 256), torch.randn(512, 256)
+        times = {}
+        for dt in (torch.float32, torch.bfloat16):
+            x, y = a.to(dt), w.to(dt)
+            torch.nn.functional.linear(x, y)
+            t = time.perf_counter()
+            for _ in range(20):
+                torch.nn.functional.linear(x, y)
+            times[dt] = time.perf_counter() - t
+        _BF16_FASTER["v"] = times[torch.bfloat16] < 0.8 * times[torch.float32]
+    return _BF16_FASTER["v"]
+
+
+def use_bf16(cfg: SamplerConfig) -> bool:
+    return bf16_is_faster() if cfg.bf16 is None else bool(cfg.bf16)
+
+
 class Sampler:
     """Binds a loaded model to a sampler configuration (bf16 copy and scheduler made once)."""
 
@@ -125,7 +155,7 @@ class Sampler:
         self.net = model.net.eval()
         self.T = model.net.cfg.frames
         self.dtype = torch.float32
-        if cfg.bf16:
+        if use_bf16(cfg):
             import copy
 
             self.net = copy.deepcopy(model.net).to(torch.bfloat16).eval()
@@ -313,7 +343,7 @@ class BaselineSampler(Sampler):
         self.nets = {}
         for name, m in models.items():
             net = m.net.eval()
-            if cfg.bf16:
+            if use_bf16(cfg):
                 import copy
 
                 net = copy.deepcopy(m.net).to(torch.bfloat16).eval()

@@ -45,7 +45,7 @@ class TrainConfig:
     contact_threshold: float = 0.01
     grad_clip: float = 1.0
     bps_cache: bool = True  # per-window BPS cached on local disk (.cache/diffgrasp/bps)
-    bf16: bool = True  # autocast the network in bfloat16 (faster on this CPU and on GPUs); fp32 losses
+    bf16: bool | None = None  # autocast the network in bfloat16 (fp32 losses); None: on GPUs and on CPUs where it is faster
     body: str | None = None  # SMPL-X folder; None = the bundled free body
     init: str | None = None  # a released model folder to start from (its weights, stats and step count)
     task: str = "diffgrasp"  # or a baseline stage (baselines.TASKS: hands, body, body_fingers, fingers): L_diff only
@@ -230,7 +230,13 @@ def train(cfg: TrainConfig, progress=print) -> Path:
                                          persistent_workers=cfg.workers > 0, drop_last=True,
                                          worker_init_fn=lambda _: torch.set_num_threads(1))
     log = open(out / "train_log.jsonl", "a") if rank == 0 else None
-    autocast = cfg.bf16
+    if cfg.bf16 is None:
+        from .sampling import bf16_is_faster
+
+        autocast = device.type == "cuda" or bf16_is_faster()
+    else:
+        autocast = cfg.bf16
+    say(f"bfloat16 autocast: {'on' if autocast else 'off'}")
 
     def loss_on(batch, sdf_bank, g=None, module=None):
         if task is not None:
@@ -329,7 +335,8 @@ def add_train_args(p) -> None:
                       ("log_every", int), ("ckpt_every", int), ("val_every", int), ("stride", int)):
         p.add_argument(f"--{name.replace('_', '-')}", type=typ, default=None)
     p.add_argument("--body", default=None, help="SMPL-X folder (default: the bundled free body)")
-    p.add_argument("--no-bf16", action="store_true", help="train the network in float32")
+    p.add_argument("--no-bf16", action="store_true", help="train the network in float32 (default: bfloat16 "
+                   "autocast on GPUs and on CPUs where it measures faster)")
     p.add_argument("--task", default="diffgrasp", help="diffgrasp, or a baseline stage: hands, body, body_fingers, "
                    "fingers (see baselines.py; L_diff only)")
     p.add_argument("--init", default=None, help="continue training a released model folder (weights, stats, step count; "
@@ -346,5 +353,5 @@ def config_from_args(a) -> TrainConfig:
     loss = {k: getattr(a, k) for k in ("w_diff", "w_recon", "w_inter") if getattr(a, k) is not None}
     if a.simple_recon:
         loss["contact_aware"] = False
-    return TrainConfig(data=a.data, out=a.out, preset=a.config, body=a.body, bf16=not a.no_bf16, init=a.init, task=a.task,
+    return TrainConfig(data=a.data, out=a.out, preset=a.config, body=a.body, bf16=False if a.no_bf16 else None, init=a.init, task=a.task,
                        loss=LossConfig(**loss), net_overrides={"part_pe": False} if a.no_part_pe else None, **kw)

@@ -310,3 +310,17 @@ def test_evaluation_and_retrieval_baseline(tiny_model):
     # retrieving a training clip finds itself: no error against its own ground truth
     b = retrieval_baseline(data, "train", 1)
     assert b["hands_jpe"] < 0.05 and b["mpjpe"] < 0.05 and b["contact_f1"] == 1.0
+
+
+def test_bf16_only_where_it_is_faster(tiny_model, monkeypatch):
+    from diffgrasp_core.checkpoint import load_model
+    from diffgrasp_core.sampling import bf16_is_faster
+
+    m = load_model(tiny_model)
+    assert FAST.bf16 is None  # the default decides by measurement
+    assert isinstance(bf16_is_faster(), bool)
+    monkeypatch.setenv("DIFFGRASP_BF16", "0")
+    assert Sampler(m, FAST).dtype == torch.float32
+    monkeypatch.setenv("DIFFGRASP_BF16", "1")
+    assert Sampler(m, FAST).dtype == torch.bfloat16
+    assert Sampler(m, FAST.replace(bf16=False)).dtype == torch.float32  # an explicit choice wins

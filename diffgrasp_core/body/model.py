@@ -271,6 +271,10 @@ class BodyModel(torch.nn.Module):
         if idx is not None:
             vt, sd, w = vt[idx], sd[idx], w[idx]
         v = vt + torch.einsum("vck,...k->...vc", sd, betas)  # (..., n, 3)
+        lead = A.shape[:-3]
+        if (self.posedirs is None and v.dim() - 2 == len(lead) and len(lead) >= 1 and v.shape[-3] == 1
+                and lead[-1] > 1):
+            return self._skin_shared(v, w, A)
         if self.posedirs is not None:
             pd = self.posedirs if idx is None else self.posedirs[idx]
             eye = torch.eye(3, dtype=rotmats.dtype, device=rotmats.device)
@@ -279,6 +283,25 @@ class BodyModel(torch.nn.Module):
         T = torch.einsum("vj,...jab->...vab", w, A[..., :3, :])  # (..., n, 3, 4)
         v = v.expand(T.shape[:-2] + (3,))
         return (T[..., :3] @ v[..., None])[..., 0] + T[..., 3]
+
+
+    @staticmethod
+    def _skin_shared(v, w, A):
+        """Linear blend skinning when the frames (the last leading dim) share one rest shape:
+        posed[v] = sum_j w_vj A_j [v; 1] as one matrix product per leading item,
+        (n, 55 * 4) @ (55 * 4, frames * 3), instead of a 3 x 4 transform per vertex and frame
+        (small inner dims broadcast slowly on CPUs; same result to float rounding)."""
+        lead = A.shape[:-3]
+        F, J_ = lead[-1], A.shape[-3]
+        n = v.shape[-2]
+        pre = lead[:-1]
+        vb = v.expand(pre + (1, n, 3)).reshape(-1, n, 3)
+        P = vb.shape[0]
+        vh = torch.cat([vb, torch.ones_like(vb[..., :1])], -1)  # (P, n, 4)
+        M = (w[None, :, :, None] * vh[:, :, None, :]).reshape(P, n, J_ * 4)
+        Ab = A[..., :3, :].reshape(P, F, J_, 3, 4).permute(0, 2, 4, 1, 3).reshape(P, J_ * 4, F * 3)
+        out = torch.bmm(M.to(Ab.dtype), Ab).reshape(P, n, F, 3).transpose(1, 2)
+        return out.reshape(lead + (n, 3))
 
 
 def _derive_vertex_sets(data: BodyModelData) -> dict[str, np.ndarray]:
