@@ -37,8 +37,7 @@ def methods(model, paper_clips, ablations=(), baselines=None):
         rows[f"{name} (no guidance)"] = lambda d, s, n, f=folder: evaluate(d, s, model=f, n_clips=n, guidance=False)
     if baselines:
         for m in ("omomo", "omomo-v2", "omomo-v3"):
-            rows[m.upper()] = (lambda d, s, n, m=m: evaluate(d, s, model=baselines, n_clips=n,
-                                                                                           method=m))
+            rows[m.upper()] = lambda d, s, n, m=m: evaluate(d, s, model=baselines, n_clips=n, method=m)
     return rows
 
 

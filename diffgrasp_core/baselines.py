@@ -63,7 +63,6 @@ TASKS = {
     "fingers": Task("fingers", tuple(_rot_cols(FINGERS)), ("obj", "bps", "hands")),
 }
 METHODS = {"omomo": ("hands", "body"), "omomo-v2": ("hands", "body_fingers"), "omomo-v3": ("hands", "body", "fingers")}
-PAPER_PARAMS = {"diffgrasp": 33.0, "omomo": 23.5, "omomo-v2": 23.9, "omomo-v3": 36.2}  # M, the paper's appendix
 
 
 def task_of(model: LoadedModel) -> str:

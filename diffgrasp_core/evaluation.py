@@ -50,6 +50,25 @@ def geometry_of(body, poses, transl, betas, geom, obj_rot, obj_transl, grid=None
     return motion_geometry(body, poses, transl, betas, geom, obj_rot, obj_transl, grid)
 
 
+def score_clip(body, clip: Clip, geom, grid, poses, transl, betas, seconds: float) -> dict:
+    """One method's motion (poses (T, 55, 3) axis-angle, transl (T, 3), betas) on a test clip at
+    15 Hz: the paper's metrics against the clip, the plausibility metrics and the time."""
+    pred = geometry_of(body, poses, transl, betas, geom, clip.obj_rot, clip.obj_transl, grid)
+    true = geometry_of(body, clip.poses, clip.transl, clip.betas, geom, clip.obj_rot, clip.obj_transl, grid)
+    row = paper_metrics(pred, true)
+    rest = np.setdiff1d(np.arange(body.num_vertices), np.concatenate(pred.hand_ids))[::8]
+    row.update(plausibility_metrics(pred, body_ids_no_hands=rest))
+    row["seconds"] = seconds
+    row["seconds_per_10s"] = seconds / (clip.frames / 15.0) * 10
+    return row
+
+
+def mean_rows(rows: list[dict]) -> dict:
+    out = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]} if rows else {}
+    out["clips"] = len(rows)
+    return out
+
+
 def simplified_track(clip: Clip, keys: int) -> tuple[np.ndarray, np.ndarray]:
     """The object's motion as ``keys`` evenly spaced keyframes, slerp/lerp between."""
     T = clip.frames
@@ -84,22 +103,11 @@ def evaluate(data: str | Path, split: str, model: str | None = None, n_clips: in
         t0 = time.perf_counter()
         m: GraspMotion = generate(req)
         dt = time.perf_counter() - t0
-        grid = cached_sdf(g)
-        pred = geometry_of(body, m.poses.reshape(-1, 55, 3), m.trans, m.betas, g, c.obj_rot, c.obj_transl, grid)
-        true = geometry_of(body, c.poses, c.transl, c.betas, g, c.obj_rot, c.obj_transl, grid)
-        row = paper_metrics(pred, true)
-        allh = np.concatenate(pred.hand_ids)
-        rest = np.setdiff1d(np.arange(body.num_vertices), allh)[::8]
-        row.update(plausibility_metrics(pred, body_ids_no_hands=rest))
-        row["seconds"] = dt
-        row["seconds_per_10s"] = dt / (c.frames / 15.0) * 10
+        row = score_clip(body, c, g, cached_sdf(g), m.poses.reshape(-1, 55, 3), m.trans, m.betas, dt)
         rows.append(row)
         if progress:
             progress(i + 1, len(clips), row)
-    keys = rows[0].keys()
-    out = {k: float(np.mean([r[k] for r in rows])) for k in keys}
-    out["clips"] = len(rows)
-    return out
+    return mean_rows(rows)
 
 
 def ground_truth_plausibility(data: str | Path, split: str, n_clips: int | None = 12) -> dict:
@@ -179,20 +187,11 @@ def retrieval_baseline(data: str | Path, split: str, n_clips: int | None = 12, p
 
         aa = matrix_to_axis_angle(torch.as_tensor(poses)).numpy()
         dt = time.perf_counter() - t0
-        grid = cached_sdf(g)
-        pred = geometry_of(body, aa, tr.numpy(), c.betas, g, c.obj_rot, c.obj_transl, grid)
-        true = geometry_of(body, c.poses, c.transl, c.betas, g, c.obj_rot, c.obj_transl, grid)
-        row = paper_metrics(pred, true)
-        rest = np.setdiff1d(np.arange(body.num_vertices), np.concatenate(pred.hand_ids))[::8]
-        row.update(plausibility_metrics(pred, body_ids_no_hands=rest))
-        row["seconds"] = dt
-        row["seconds_per_10s"] = dt / (c.frames / 15.0) * 10
+        row = score_clip(body, c, g, cached_sdf(g), aa, tr.numpy(), c.betas, dt)
         rows.append(row)
         if progress:
             progress(i + 1, n_clips, row)
-    out = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
-    out["clips"] = len(rows)
-    return out
+    return mean_rows(rows)
 
 
 def teacher_baseline(data: str | Path, split: str, n_clips: int | None = 12, seed: int = 1, progress=None) -> dict:
@@ -214,18 +213,8 @@ def teacher_baseline(data: str | Path, split: str, n_clips: int | None = 12, see
         except ValueError:
             failed += 1
             continue
-        dt = time.perf_counter() - t0
-        pred = geometry_of(body, out["poses"], out["transl"], c.betas, g, c.obj_rot, c.obj_transl, grid)
-        true = geometry_of(body, c.poses, c.transl, c.betas, g, c.obj_rot, c.obj_transl, grid)
-        row = paper_metrics(pred, true)
-        rest = np.setdiff1d(np.arange(body.num_vertices), np.concatenate(pred.hand_ids))[::8]
-        row.update(plausibility_metrics(pred, body_ids_no_hands=rest))
-        row["seconds"] = dt
-        row["seconds_per_10s"] = dt / (c.frames / 15.0) * 10
+        row = score_clip(body, c, g, grid, out["poses"], out["transl"], c.betas, time.perf_counter() - t0)
         rows.append(row)
         if progress:
             progress(i + 1, len(clips), row)
-    out = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]} if rows else {}
-    out["clips"] = len(rows)
-    out["failed"] = failed
-    return out
+    return {**mean_rows(rows), "failed": failed}

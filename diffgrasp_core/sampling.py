@@ -147,19 +147,23 @@ def use_bf16(cfg: SamplerConfig) -> bool:
     return bf16_is_faster() if cfg.bf16 is None else bool(cfg.bf16)
 
 
+def sampling_net(net: torch.nn.Module, cfg: SamplerConfig) -> tuple[torch.nn.Module, torch.dtype]:
+    """The network to sample with: a bfloat16 copy where that is faster (``use_bf16``), else itself."""
+    if use_bf16(cfg):
+        import copy
+
+        return copy.deepcopy(net).to(torch.bfloat16).eval(), torch.bfloat16
+    return net.eval(), torch.float32
+
+
 class Sampler:
     """Binds a loaded model to a sampler configuration (bf16 copy and scheduler made once)."""
 
     def __init__(self, model: LoadedModel, cfg: SamplerConfig = FAST):
         self.model, self.cfg = model, cfg
-        self.net = model.net.eval()
+        self.net, self.dtype = sampling_net(model.net, cfg)
         self.T = model.net.cfg.frames
-        self.dtype = torch.float32
-        if use_bf16(cfg):
-            import copy
-
-            self.net = copy.deepcopy(model.net).to(torch.bfloat16).eval()
-            self.dtype = torch.bfloat16
+        self.stages = 1  # diffusion chains per window (the progress bar's units)
         self.sched = DDPMScheduler(model.net.cfg.max_steps)
         self.sched.set_timesteps(min(cfg.steps, self.sched.N))
         self.stats = model.stats
@@ -198,7 +202,7 @@ class Sampler:
         reports = []
         betas = scene.betas[None].expand(C, -1)
         per_window = len(self.sched.timesteps)
-        total_units = len(starts) * (per_window * getattr(self, "stages", 1) + (20 if cfg.guidance else 0))
+        total_units = len(starts) * (per_window * self.stages + (20 if cfg.guidance else 0))
         unit = [0]
 
         def tick(k=1, stage="denoising"):
@@ -340,14 +344,7 @@ class BaselineSampler(Sampler):
         super().__init__(first, dataclasses.replace(cfg, guidance=False))
         self.models = models
         self.stages = len(models)
-        self.nets = {}
-        for name, m in models.items():
-            net = m.net.eval()
-            if use_bf16(cfg):
-                import copy
-
-                net = copy.deepcopy(m.net).to(torch.bfloat16).eval()
-            self.nets[name] = net
+        self.nets = {name: self.net if m is first else sampling_net(m.net, cfg)[0] for name, m in models.items()}
 
     def _window(self, ctx, W, bps, ident, gens, known, known_x, timings, tick, cancel):
         from .baselines import TASKS, assemble, norm_hands, target_of_motion

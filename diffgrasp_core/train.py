@@ -239,32 +239,26 @@ def train(cfg: TrainConfig, progress=print) -> Path:
     say(f"bfloat16 autocast: {'on' if autocast else 'off'}")
 
     def loss_on(batch, sdf_bank, g=None, module=None):
-        if task is not None:
-            return task_loss(batch, g, module)
-        x0 = stats.norm_motion(batch["motion"])
+        x0 = stats.norm_motion(batch["motion"] if task is None else task.target(batch))
         B = x0.shape[0]
         n = torch.randint(0, sched.N, (B,), generator=g, device="cpu").to(device)
         noise = torch.randn(x0.shape, generator=g, device="cpu").to(device)
         x_n = sched.add_noise(x0, noise, n)
+        ident, hands = batch["ident"], None
+        if task is not None:  # a baseline stage: no identity input, maybe the true wrists
+            from .baselines import TASKS, norm_hands
+
+            ident = None
+            if "hands" in task.conditions:
+                hands = norm_hands(TASKS["hands"].target(batch), stats)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
-            x0_hat = (module or model)(x_n, n, stats.norm_obj(batch["obj"]), stats.norm_bps(batch["bps"]), batch["ident"])
+            x0_hat = (module or model)(x_n, n, stats.norm_obj(batch["obj"]), stats.norm_bps(batch["bps"]), ident, hands)
+        if task is not None:
+            diff = ((x0_hat.float() - x0) ** 2).mean()
+            return {"diff": diff, "total": diff}
         oi = batch["object_index"]
         sdf = (sdf_bank[0][oi], sdf_bank[1][oi], sdf_bank[2][oi])
         return diffgrasp_losses(x0_hat.float(), x0, batch, stats, body, sdf, cfg.loss)
-
-    def task_loss(batch, g, module):
-        from .baselines import norm_hands
-
-        x0 = stats.norm_motion(task.target(batch))
-        B = x0.shape[0]
-        n = torch.randint(0, sched.N, (B,), generator=g, device="cpu").to(device)
-        noise = torch.randn(x0.shape, generator=g, device="cpu").to(device)
-        x_n = sched.add_noise(x0, noise, n)
-        hands = norm_hands(batch["joints"][..., [20, 21], :].flatten(-2), stats) if "hands" in task.conditions else None
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
-            x0_hat = (module or model)(x_n, n, stats.norm_obj(batch["obj"]), stats.norm_bps(batch["bps"]), None, hands)
-        diff = ((x0_hat.float() - x0) ** 2).mean()
-        return {"diff": diff, "total": diff}
 
     def validate():
         net.eval()

@@ -284,7 +284,6 @@ class BodyModel(torch.nn.Module):
         v = v.expand(T.shape[:-2] + (3,))
         return (T[..., :3] @ v[..., None])[..., 0] + T[..., 3]
 
-
     @staticmethod
     def _skin_shared(v, w, A):
         """Linear blend skinning when the frames (the last leading dim) share one rest shape:

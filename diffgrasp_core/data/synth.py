@@ -90,6 +90,12 @@ class Scene:
     hands: tuple  # ('right',) / ('left',) / ('left', 'right')
 
 
+def choose_hand(x0: float, rng) -> tuple:
+    """The hand for a one-hand grasp from the object's x in the body's frame (facing -y, so -x is
+    the body's right): the nearer hand, either (60% right) within 6 cm of the midline."""
+    return ("right",) if x0 < -0.06 else ("left",) if x0 > 0.06 else (("right",) if rng.random() < 0.6 else ("left",))
+
+
 def _program_keys(rng, program: str, P0: np.ndarray, t0: float, ref: dict, hand: str,
                   off: np.ndarray) -> tuple[list, float, np.ndarray | None]:
     """Held-phase keyframes from P0 (on the table, at time t0) back to a pose on the table.
@@ -419,7 +425,7 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
         hands = ("left", "right")
         program = "two_hand_carry"
     else:
-        hands = ("right",) if x0 < -0.06 else ("left",) if x0 > 0.06 else (("right",) if rng.random() < 0.6 else ("left",))
+        hands = choose_hand(x0, rng)
         program = PROGRAMS[rng.integers(len(PROGRAMS))]
         u = rng.random()
         if extent.max() >= 0.15 and u < HANDOVER_SHARE:  # two hands fit on long objects only

@@ -20,7 +20,7 @@ from ..representation import CanonicalFrame
 from ..rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from .hand import HandGeometry, synthesize_grasp
 from .ik import IKTargets, initial_stance, solve_ik
-from .synth import FPS, J, hand_targets
+from .synth import FPS, J, choose_hand, hand_targets
 
 LARGE = 0.30  # m: objects this wide are carried with both hands (the generator's large boxes)
 
@@ -74,8 +74,7 @@ def teacher_motion(body: BodyModel, betas: np.ndarray, geom, sdf, obj_rot: np.nd
     if large:
         hands = ("left", "right")
     else:
-        x0 = c_on[0] - pel[0]
-        hands = ("right",) if x0 < -0.06 else ("left",) if x0 > 0.06 else (("right",) if rng.random() < 0.6 else ("left",))
+        hands = choose_hand(c_on[0] - pel[0], rng)
     ref_sh = {"left": joints0[J["left_shoulder"]], "right": joints0[J["right_shoulder"]]}
     grasps = {}
     for h in hands:
