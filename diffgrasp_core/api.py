@@ -11,7 +11,6 @@ wrong and what to do.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -26,7 +25,7 @@ import torch
 
 from .body.model import BodyModel, BodyModelError, load_body_model
 from .checkpoint import CheckpointError, LoadedModel, load_model
-from .geometry import GeometryError, ObjectGeometry, SDFGrid, load_object, object_from_arrays
+from .geometry import GeometryError, ObjectGeometry, SDFGrid, cached_sdf, load_object, object_from_arrays
 from .data.clips import _slerp
 from .guidance import check_cancel
 from .representation import CanonicalFrame, GENDER_INDEX
@@ -283,33 +282,6 @@ def hand_subsets(body: BodyModel, model: LoadedModel, per_hand: int = 256) -> di
         _, nn = cKDTree(pts).query(rest[h].numpy())
         out[h] = torch.unique(ids[torch.as_tensor(nn)])
     return out
-
-
-_SDF_CACHE: dict = {}
-
-
-def cached_sdf(geom: ObjectGeometry, resolution: int = 64, cache_dir: str | Path | None = None) -> SDFGrid:
-    """The object's SDF grid, cached in memory and on disk (keyed by the mesh's bytes)."""
-    key = hashlib.sha1(geom.vertices.tobytes() + geom.faces.tobytes() + str(resolution).encode()).hexdigest()[:20]
-    if key in _SDF_CACHE:
-        return _SDF_CACHE[key]
-    root = Path(cache_dir) if cache_dir else Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "diffgrasp"
-    f = root / f"sdf_{key}.npz"
-    grid = None
-    try:
-        with np.load(f) as z:
-            grid = SDFGrid(torch.as_tensor(z["values"]), torch.as_tensor(z["lo"]), torch.as_tensor(z["hi"]))
-    except (OSError, ValueError, KeyError, EOFError):
-        grid = geom.sdf_grid(resolution)
-        try:
-            root.mkdir(parents=True, exist_ok=True)
-            tmp = f.with_suffix(f".{os.getpid()}.tmp.npz")
-            np.savez(tmp, values=grid.values.numpy(), lo=grid.lo.numpy(), hi=grid.hi.numpy())
-            os.replace(tmp, f)
-        except OSError:
-            pass  # a read-only cache is only slower
-    _SDF_CACHE[key] = grid
-    return grid
 
 
 _MODELS: dict = {}

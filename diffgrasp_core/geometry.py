@@ -5,6 +5,8 @@ t maps an object-frame point p to world ``R_t @ p + t_t``.
 """
 from __future__ import annotations
 
+import hashlib
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -99,6 +101,43 @@ class ObjectGeometry:
             self._sdf = SDFGrid(torch.as_tensor(vals, dtype=torch.float32), torch.as_tensor(lo, dtype=torch.float32),
                                 torch.as_tensor(hi, dtype=torch.float32))
         return self._sdf
+
+
+_SDF_MEMORY: dict = {}
+
+
+def default_cache_dir() -> Path:
+    """$XDG_CACHE_HOME/diffgrasp (or ~/.cache/diffgrasp): SDF grids and BPS windows."""
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "diffgrasp"
+
+
+def cached_sdf(geom: "ObjectGeometry", resolution: int = 64, cache_dir: str | Path | None = None,
+               file: str | Path | None = None) -> SDFGrid:
+    """The object's SDF grid, computed once: kept in memory (keyed by the mesh's bytes) and on
+    disk, at ``file`` if given (the generator keeps its grids next to its meshes) or in
+    ``cache_dir`` (default :func:`default_cache_dir`). Files are written atomically, so processes
+    sharing a cache never read half a file; a read-only cache is only slower."""
+    key = hashlib.sha1(geom.vertices.tobytes() + geom.faces.tobytes() + str(resolution).encode()).hexdigest()[:20]
+    if key in _SDF_MEMORY:
+        return _SDF_MEMORY[key]
+    f = Path(file) if file else (Path(cache_dir) if cache_dir else default_cache_dir()) / f"sdf_{key}.npz"
+    try:
+        with np.load(f) as z:
+            grid = SDFGrid(torch.as_tensor(z["values"]), torch.as_tensor(z["lo"]), torch.as_tensor(z["hi"]))
+        if grid.values.shape[0] != resolution:
+            raise ValueError("another resolution")
+    except (OSError, ValueError, KeyError, EOFError):  # absent, partly written or stale
+        grid = geom.sdf_grid(resolution)
+        try:
+            f.parent.mkdir(parents=True, exist_ok=True)
+            tmp = f.with_name(f".{f.stem}.{os.getpid()}.tmp.npz")
+            np.savez(tmp, values=grid.values.numpy(), lo=grid.lo.numpy(), hi=grid.hi.numpy())
+            os.replace(tmp, f)
+        except OSError:
+            pass
+    geom._sdf = grid
+    _SDF_MEMORY[key] = grid
+    return grid
 
 
 def object_from_arrays(vertices, faces, name: str = "object", n_surface: int = 4000, seed: int = 0) -> ObjectGeometry:

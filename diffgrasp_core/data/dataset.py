@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from ..body.model import BodyModel, load_body_model
-from ..geometry import ObjectGeometry, bps_encode, grid_sdf, load_object, make_bps_basis
+from ..geometry import ObjectGeometry, bps_encode, cached_sdf, grid_sdf, load_object, make_bps_basis
 from ..representation import (WRISTS, CanonicalFrame, identity_condition, object_condition, pack_motion)
 from ..rotations import axis_angle_to_matrix
 from .clips import Clip, DataError, read_dataset, resample_clip
@@ -83,24 +83,8 @@ class WindowDataset(torch.utils.data.Dataset):
     def sdf_bank(self):
         """(values (n_obj, R, R, R), lo (n_obj, 3), hi (n_obj, 3)), disk-cached per mesh."""
         if self._sdf_bank is None:
-            vals, los, his = [], [], []
-            self.cache_dir.mkdir(parents=True, exist_ok=True)
-            for o in self.object_ids:
-                g = self.objects[o]
-                h = hashlib.sha1(g.vertices.tobytes() + g.faces.tobytes() + str(self._sdf_resolution).encode()).hexdigest()[:16]
-                f = self.cache_dir / f"sdf_{o}_{h}.npz"
-                try:
-                    with np.load(f) as z:
-                        v, lo, hi = z["values"], z["lo"], z["hi"]
-                except (OSError, ValueError, KeyError, EOFError):  # absent, or partly written
-                    grid = g.sdf_grid(self._sdf_resolution)
-                    v, lo, hi = grid.values.numpy(), grid.lo.numpy(), grid.hi.numpy()
-                    tmp = f.with_suffix(f".{os.getpid()}.tmp.npz")
-                    np.savez(tmp, values=v, lo=lo, hi=hi)
-                    os.replace(tmp, f)  # atomic: processes sharing the cache never see half a file
-                vals.append(torch.as_tensor(v))
-                los.append(torch.as_tensor(lo))
-                his.append(torch.as_tensor(hi))
+            grids = [cached_sdf(self.objects[o], self._sdf_resolution, self.cache_dir) for o in self.object_ids]
+            vals, los, his = [g.values for g in grids], [g.lo for g in grids], [g.hi for g in grids]
             self._sdf_bank = (torch.stack(vals), torch.stack(los), torch.stack(his))
         return self._sdf_bank
 

@@ -20,7 +20,7 @@ import torch
 
 from ..body import smplx_format as fmt
 from ..body.model import BodyModel, load_body_model
-from ..geometry import object_from_arrays
+from ..geometry import cached_sdf, object_from_arrays
 from ..rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from ..rotations import rotation_about as _rot
 from .clips import Clip, write_objects_json
@@ -649,27 +649,12 @@ def _init_worker(out: str, object_ids: list[str]) -> None:
     for o in object_ids:
         m = catalogue_mesh(o)
         geoms[o] = g = object_from_arrays(m.vertices, m.faces, o)
-        g._sdf = _cached_grid(Path(out) / "objects" / f"{o}.sdf64.npz", g)
+        cached_sdf(g, 64, file=Path(out) / "objects" / f"{o}.sdf64.npz")
         if o in HOLLOW:
             h = grasp_mesh(o)
-            grasp_sdfs[o] = _cached_grid(Path(out) / "objects" / f"{o}.hull_sdf64.npz",
-                                         object_from_arrays(h.vertices, h.faces, o))
+            grasp_sdfs[o] = cached_sdf(object_from_arrays(h.vertices, h.faces, o), 64,
+                                       file=Path(out) / "objects" / f"{o}.hull_sdf64.npz")
     _W["geoms"], _W["grasp_sdfs"] = geoms, grasp_sdfs
-
-
-def _cached_grid(f: Path, g):
-    """g's 64^3 SDF grid, read from or written (atomically) to ``f``."""
-    from ..geometry import SDFGrid
-
-    try:
-        with np.load(f) as z:
-            return SDFGrid(torch.as_tensor(z["values"]), torch.as_tensor(z["lo"]), torch.as_tensor(z["hi"]))
-    except (OSError, ValueError, KeyError, EOFError):
-        grid = g.sdf_grid(64)
-        tmp = f.with_suffix(f".{os.getpid()}.tmp.npz")
-        np.savez(tmp, values=grid.values.numpy(), lo=grid.lo.numpy(), hi=grid.hi.numpy())
-        os.replace(tmp, f)
-        return grid
 
 
 def _run_batch(args) -> list[dict]:
