@@ -189,19 +189,10 @@ class BodyModel(torch.nn.Module):
         self.register_buffer("faces", torch.as_tensor(data.faces), persistent=False)
         self.num_betas = data.shapedirs.shape[2]
         self._sets = _derive_vertex_sets(data)
-        # tree levels for batched forward kinematics: (joint ids, their parents' positions in the
-        # concatenation order built level by level)
+        # tree levels for batched forward kinematics, for the whole tree and for its first 22
+        # joints (the body without jaw, eyes and fingers: what the generator's IK needs)
         par = [int(p) for p in data.parents]
-        depth = [0] * len(par)
-        for j in range(1, len(par)):
-            depth[j] = depth[par[j]] + 1
-        order, levels = [0], []
-        for d in range(1, max(depth) + 1):
-            idx = [j for j in range(len(par)) if depth[j] == d]
-            levels.append((idx, [order.index(par[j]) for j in idx]))
-            order += idx
-        self._levels = levels
-        self._inv_order = [order.index(j) for j in range(len(par))]
+        self._levels_by_n = {n: _tree_levels(par[:n]) for n in (len(par), fmt.NUM_BODY_JOINTS + 1)}
 
     @property
     def num_vertices(self) -> int:
@@ -221,25 +212,30 @@ class BodyModel(torch.nn.Module):
         return self.J_template + torch.einsum("jck,...k->...jc", self.J_shapedirs, betas)
 
     def forward_kinematics(self, rotmats: torch.Tensor, rest_joints: torch.Tensor):
-        """rotmats (..., 55, 3, 3), rest_joints (..., 55, 3) -> posed joints (..., 55, 3) and the
-        rest-relative transforms A (..., 55, 4, 4) (smplx's batch_rigid_transform)."""
-        lead = torch.broadcast_shapes(rotmats.shape[:-3], rest_joints.shape[:-2])
-        rotmats = rotmats.expand(lead + rotmats.shape[-3:])
-        rest_joints = rest_joints.expand(lead + rest_joints.shape[-2:])
-        parents = self.parents
+        """rotmats (..., n, 3, 3), rest_joints (..., >= n, 3) -> posed joints (..., n, 3) and the
+        rest-relative transforms A (..., n, 4, 4) (smplx's batch_rigid_transform), for the whole
+        tree (n = 55) or the body without jaw, eyes and fingers (n = 22, the generator's IK)."""
+        n = rotmats.shape[-3]
+        if n not in self._levels_by_n or rest_joints.shape[-2] < n:
+            raise ValueError(f"forward kinematics takes {sorted(self._levels_by_n)} joints, got {n}")
+        rest_joints = rest_joints[..., :n, :]
+        if rotmats.shape[:-3] != rest_joints.shape[:-2]:  # (broadcast_shapes costs ~10 ms on CPU)
+            lead = torch.broadcast_shapes(rotmats.shape[:-3], rest_joints.shape[:-2])
+            rotmats = rotmats.expand(lead + rotmats.shape[-3:])
+            rest_joints = rest_joints.expand(lead + rest_joints.shape[-2:])
+        parents = self.parents[:n]
         rel = torch.cat([rest_joints[..., :1, :], rest_joints[..., 1:, :] - rest_joints[..., parents[1:], :]], -2)
         # one batched step per depth of the tree (10 for SMPL-X) instead of one per joint
-        R = rotmats[..., :1, :, :]
-        joints = rel[..., :1, :]
-        order = [0]
-        for idx, par_pos in self._levels:
-            Rp = R[..., par_pos, :, :]
-            R = torch.cat([R, Rp @ rotmats[..., idx, :, :]], -3)
-            joints = torch.cat([joints, joints[..., par_pos, :] + (Rp @ rel[..., idx, :, None])[..., 0]], -2)
-            order += idx
-        inv = self._inv_order
-        R = R[..., inv, :, :]  # back to joint order
-        joints = joints[..., inv, :]
+        # (a joint's parent is one level up: each level reads only the previous one, and the
+        # levels are concatenated once at the end, which keeps autograd's graph small)
+        Rs, Js = [rotmats[..., :1, :, :]], [rel[..., :1, :]]
+        levels, inv = self._levels_by_n[n]
+        for idx, par_pos in levels:
+            Rp = Rs[-1][..., par_pos, :, :]
+            Js.append(Js[-1][..., par_pos, :] + (Rp @ rel[..., idx, :, None])[..., 0])
+            Rs.append(Rp @ rotmats[..., idx, :, :])
+        R = torch.cat(Rs, -3)[..., inv, :, :]  # back to joint order
+        joints = torch.cat(Js, -2)[..., inv, :]
         # A maps a rest-pose point x to R (x - J_rest) + J_posed
         t = joints - (R @ rest_joints[..., None])[..., 0]
         bottom = R.new_zeros(R.shape[:-2] + (1, 4))
@@ -301,6 +297,21 @@ class BodyModel(torch.nn.Module):
         Ab = A[..., :3, :].reshape(P, F, J_, 3, 4).permute(0, 2, 4, 1, 3).reshape(P, J_ * 4, F * 3)
         out = torch.bmm(M.to(Ab.dtype), Ab).reshape(P, n, F, 3).transpose(1, 2)
         return out.reshape(lead + (n, 3))
+
+
+def _tree_levels(par: list[int]):
+    """Per depth of the kinematic tree: (joint ids, their parents' positions in the level
+    above), and the inverse of the order the levels concatenate to."""
+    depth = [0] * len(par)
+    for j in range(1, len(par)):
+        depth[j] = depth[par[j]] + 1
+    order, levels, prev = [0], [], [0]
+    for d in range(1, max(depth, default=0) + 1):
+        idx = [j for j in range(len(par)) if depth[j] == d]
+        levels.append((idx, [prev.index(par[j]) for j in idx]))
+        order += idx
+        prev = idx
+    return levels, [order.index(j) for j in range(len(par))]
 
 
 def _derive_vertex_sets(data: BodyModelData) -> dict[str, np.ndarray]:

@@ -74,18 +74,19 @@ def initial_stance(body: BodyModel, betas: torch.Tensor):
     (transl (B, 3), joints (B, 55, 3), wrist transforms (B, 2, 4, 4))."""
     from ..rotations import axis_angle_to_matrix as a2m
 
-    B = betas.shape[0]
+    uniq, inv = torch.unique(betas, dim=0, return_inverse=True)  # (a clip's frames share betas)
+    B = uniq.shape[0]
     rm = torch.eye(3).repeat(B, 55, 1, 1)
     rm[:, 0] = X90
     rm[:, 1:22] = a2m(standing_pose())
     with torch.no_grad():
-        out = body(rm, betas, vertices="soles")
+        out = body(rm, uniq, vertices="soles")
     transl = torch.zeros(B, 3)
     transl[:, 2] = -out.vertices[:, :, 2].min(1).values
     joints = out.joints + transl[:, None]
     A = out.transforms[:, [J["left_wrist"], J["right_wrist"]]].clone()
     A[:, :, :3, 3] = joints[:, [J["left_wrist"], J["right_wrist"]]]  # the wrist joints' world pose
-    return transl, joints, A
+    return transl[inv], joints[inv], A[inv]
 
 
 def solve_ik(body: BodyModel, betas: torch.Tensor, tg: IKTargets, iters: int = 200, lr: float = 0.03,
@@ -128,17 +129,16 @@ def solve_ik(body: BodyModel, betas: torch.Tensor, tg: IKTargets, iters: int = 2
     free = (1 - tg.wrist_w).clamp(0, 1)  # free hand: its arm follows the relaxed prior strongly
     arm_joints = {0: [J["left_shoulder"] - 1, J["left_elbow"] - 1, J["left_collar"] - 1],
                   1: [J["right_shoulder"] - 1, J["right_elbow"] - 1, J["right_collar"] - 1]}
-    betas_b = betas
+    rest = body.rest_joints(betas)
 
     def forward():
-        rm = torch.cat([rot6d_to_matrix(go6)[:, None], axis_angle_to_matrix(body_pose),
-                        eye.expand(T, 3, 3, 3), hands_rm], 1)
-        out = body(rm, betas_b, transl)
-        return rm, out
+        # the body's 22 joints only: jaw, eyes and fingers move no joint the losses look at
+        rm = torch.cat([rot6d_to_matrix(go6)[:, None], axis_angle_to_matrix(body_pose)], 1)
+        jts, A = body.forward_kinematics(rm, rest)
+        return rm, jts + transl[:, None], A
 
     for it in range(iters):
-        rm, out = forward()
-        jts, A = out.joints, out.transforms
+        rm, jts, A = forward()
         wp = jts[:, wrist_ids]
         wr = A[:, wrist_ids, :3, :3]
         e_pos = ((wp - tg.wrist_pos) ** 2).sum(-1)
@@ -187,9 +187,10 @@ def solve_ik(body: BodyModel, betas: torch.Tensor, tg: IKTargets, iters: int = 2
         opt.step()
         sched.step()
     with torch.no_grad():
-        rm, out = forward()
-        wp = out.joints[:, wrist_ids]
-        wr = out.transforms[:, wrist_ids, :3, :3]
+        rm, jts, A = forward()
+        rm = torch.cat([rm, eye.expand(T, 3, 3, 3), hands_rm], 1)
+        wp = jts[:, wrist_ids]
+        wr = A[:, wrist_ids, :3, :3]
         err = (wp - tg.wrist_pos).norm(dim=-1) * (tg.wrist_w > 0)
         cosang = ((torch.einsum("thij,thij->th", wr, tg.wrist_rot) - 1) / 2).clamp(-1, 1)
         rerr = torch.acos(cosang) * (tg.wrist_w > 0)

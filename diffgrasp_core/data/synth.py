@@ -65,19 +65,23 @@ def _slerp_R(R0, R1, w):
 
 
 def interpolate_keys(keys: list[tuple[float, np.ndarray]], times: np.ndarray) -> np.ndarray:
-    """Keyframes [(t, 4x4)] -> (len(times), 4, 4), min-jerk between successive keys."""
+    """Keyframes [(t, 4x4)] -> (len(times), 4, 4), min-jerk between successive keys (one slerp
+    per pair of keys, not per frame)."""
+    times = np.asarray(times, dtype=float)
+    tk = np.array([t for t, _ in keys])
     out = np.zeros((len(times), 4, 4))
-    for i, t in enumerate(times):
-        if t <= keys[0][0]:
-            out[i] = keys[0][1]
-            continue
-        if t >= keys[-1][0]:
-            out[i] = keys[-1][1]
-            continue
-        k = max(j for j in range(len(keys) - 1) if keys[j][0] <= t)
+    first, last = times <= tk[0], times >= tk[-1]
+    out[first] = keys[0][1]
+    out[last & ~first] = keys[-1][1]
+    seg = np.clip(np.searchsorted(tk, times, side="right") - 1, 0, len(keys) - 2)
+    mid = ~first & ~last
+    for k in np.unique(seg[mid]):
+        m = mid & (seg == k)
         (ta, A), (tb, B) = keys[k], keys[k + 1]
-        w = _minjerk((t - ta) / max(tb - ta, 1e-9))
-        out[i] = _T(_slerp_R(A[:3, :3], B[:3, :3], w), A[:3, 3] * (1 - w) + B[:3, 3] * w)
+        w = _minjerk((times[m] - ta) / max(tb - ta, 1e-9))
+        out[m, :3, :3] = _slerp_R(A[:3, :3], B[:3, :3], w)
+        out[m, :3, 3] = A[:3, 3] * (1 - w[:, None]) + B[:3, 3] * w[:, None]
+        out[m, 3, 3] = 1.0
     return out
 
 
@@ -547,8 +551,9 @@ def finish_clip(ctx: dict, res, body: BodyModel, info: dict) -> tuple[Clip | Non
 
     # the object follows the reached wrist while held (no sliding by construction)
     rm = axis_angle_to_matrix(res.poses)
-    with torch.no_grad():
-        out = body(rm, bt.expand(T, -1), res.transl, vertices="all")
+    with torch.no_grad():  # frames share one shape: skinned as one matrix product
+        o = body(rm[None], bt[None], res.transl[None], vertices="all")
+        out = type(o)(o.joints[0], o.vertices[0], o.transforms[0])
     P_final = _object_from_wrists(out, slice(0, T), ctx)
     obj_rot, obj_tr = P_final[:, :3, :3], P_final[:, :3, 3]
 
