@@ -38,7 +38,8 @@ def stage(build_dir: Path, wheels: Path | None = None) -> Path:
         shutil.rmtree(src)
     shutil.copytree(ROOT / "blender_addon", src, ignore=IGNORE)
     shutil.copytree(ROOT / "diffgrasp_core", src / "diffgrasp_core", ignore=IGNORE)
-    shutil.copytree(ROOT / "models", src / "models", ignore=shutil.ignore_patterns("__pycache__", "*.tmp*"))
+    # the OMOMO baselines (models/baselines) are for the CLI's comparison only: not in the zip
+    shutil.copytree(ROOT / "models", src / "models", ignore=shutil.ignore_patterns("__pycache__", "*.tmp*", "baselines"))
     if wheels is not None:
         found = sorted(Path(wheels).glob("*.whl"))
         if not found:

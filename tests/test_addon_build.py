@@ -55,4 +55,5 @@ def test_offline_build_bundles_wheels_per_platform(tmp_path):
         assert len(wheels) == 1 and tag in wheels[0]
         assert any(n.endswith("diffgrasp_core/api.py") for n in names)
         assert any(n.endswith("models/body/smplx/SMPLX_NEUTRAL.npz") for n in names)
+        assert not any("models/baselines" in n for n in names)  # the OMOMO stages stay outside
     assert build_addon.wheel_platforms("x-1-py3-none-any.whl") == set()

@@ -137,21 +137,23 @@ def solve_ik(body: BodyModel, betas: torch.Tensor, tg: IKTargets, iters: int = 2
         jts, A = body.forward_kinematics(rm, rest)
         return rm, jts + transl[:, None], A
 
+    # the joints the losses read, gathered once per iteration (each separate index of the full
+    # (T, 22, 4, 4) transforms costs a full-size zero-filled gradient in the backward pass)
+    sel = wrist_ids + feet_ids + [J["left_ankle"], J["right_ankle"], 0, J["spine3"], J["head"]]
+    ank0 = X90.expand(T, 2, 3, 3)
+    mid = feet0[:, :, :2].mean(1)
     for it in range(iters):
-        rm, jts, A = forward()
-        wp = jts[:, wrist_ids]
-        wr = A[:, wrist_ids, :3, :3]
+        rm, jts_all, A_all = forward()
+        jts, R = jts_all[:, sel], A_all[:, sel, :3, :3]
+        wp, wr = jts[:, :2], R[:, :2]
         e_pos = ((wp - tg.wrist_pos) ** 2).sum(-1)
         e_rot = ((wr - tg.wrist_rot) ** 2).sum((-1, -2))
         loss = (tg.wrist_w * (1500 * e_pos + rot_weight * e_rot)).sum()
-        loss = loss + 30000 * ((jts[:, feet_ids] - feet0) ** 2).sum()
-        ank = A[:, [J["left_ankle"], J["right_ankle"]], :3, :3]
-        ank0 = X90.expand_as(ank)
-        loss = loss + 60 * ((ank - ank0) ** 2).sum()
+        loss = loss + 30000 * ((jts[:, 2:6] - feet0) ** 2).sum()
+        loss = loss + 60 * ((R[:, 6:8] - ank0) ** 2).sum()
         # balance: pelvis (and chest) over the feet's midpoint, within a few cm
-        mid = feet0[:, :, :2].mean(1)
-        for jj, tol in ((0, 0.06), (J["spine3"], 0.14), (J["head"], 0.22)):
-            off = (jts[:, jj, :2] - mid).norm(dim=-1)
+        for k, tol in ((8, 0.06), (9, 0.14), (10, 0.22)):
+            off = (jts[:, k, :2] - mid).norm(dim=-1)
             loss = loss + 30 * ((off - tol).clamp_min(0) ** 2).sum()
         d = body_pose - prior
         loss = loss + 0.5 * (pw * d ** 2).sum()
@@ -166,12 +168,12 @@ def solve_ik(body: BodyModel, betas: torch.Tensor, tg: IKTargets, iters: int = 2
             kn = body_pose[:, J[k] - 1]
             loss = loss + 20 * ((kn[:, 0].clamp_max(0)) ** 2 + kn[:, 1] ** 2 + kn[:, 2] ** 2).sum()
         # head looks at the target: the head's forward (+z of the body frame) toward it
-        fwd = A[:, J["head"], :3, 2]
-        to = torch.nn.functional.normalize(tg.look - jts[:, J["head"]], dim=-1)
+        fwd = R[:, 10, :, 2]
+        to = torch.nn.functional.normalize(tg.look - jts[:, 10], dim=-1)
         loss = loss + 0.2 * (1 - (fwd * to).sum(-1)).sum()
         # the torso stays upright unless a low target asks for a stoop (no side lean)
-        chest_up = A[:, J["spine3"], :3, 1]
-        pelvis_up = A[:, 0, :3, 1]
+        chest_up = R[:, 9, :, 1]
+        pelvis_up = R[:, 8, :, 1]
         loss = loss + 20.0 * (chest_up[:, 0] ** 2 + chest_up[:, 1].clamp_min(0) ** 2 + 0.1 * (1 - chest_up[:, 2])).sum()
         loss = loss + 30.0 * (1 - pelvis_up[:, 2]).sum()
         # smoothness
