@@ -1,5 +1,5 @@
 """The evaluation report: python benchmarks/evaluation_report.py --data DIR [--model M] [--clips 12]
-    [--ablation "NAME=RUN_FOLDER" ...] [--baselines DIR]
+    [--ablation "NAME=RUN_FOLDER" ...] [--baselines DIR] [--skip ROW ...] [--merge EARLIER.json ...]
 
 Rows (methods) x the paper's eight metrics (Table 1 layout) on both held-out splits (unseen
 objects, unseen subjects), then the plausibility metrics and the sampling time; plus the
@@ -59,38 +59,51 @@ def main():
     ap.add_argument("--baselines", default=None, help="the OMOMO stage networks' folder (models/baselines)")
     ap.add_argument("--splits", default="test_objects,test_subjects")
     ap.add_argument("--skip", action="append", default=[], help="a method row to leave out (repeatable, substring)")
+    ap.add_argument("--merge", action="append", default=[],
+                    help="an earlier report's JSON to start from (repeatable; rows run now replace its rows)")
+    ap.add_argument("--tables-only", action="store_true", help="run nothing: the tables of the --merge files")
     ap.add_argument("--json", default="evaluation.json")
     ap.add_argument("--md", default="evaluation.md")
     a = ap.parse_args()
-    res = {}
-    for split in a.splits.split(","):
-        res[split] = {}
+    res: dict = {}
+    for f in a.merge:
+        for part, rows in json.loads(Path(f).read_text()).items():
+            res.setdefault(part, {}).update(rows)
+    gt = "Ground truth (the generator's clips)"
+    for split in ([] if a.tables_only else a.splits.split(",")):
+        res.setdefault(split, {})
         for name, fn in methods(a.model, a.paper_clips, a.ablation, a.baselines).items():
             if any(k in name for k in a.skip):
                 continue
             t = time.time()
             res[split][name] = fn(a.data, split, a.clips)
             print(f"{split} | {name}: {time.time() - t:.0f} s  F1 {res[split][name]['contact_f1']:.3f}", flush=True)
-        res[split]["Ground truth (the generator's clips)"] = ground_truth_plausibility(a.data, split, a.clips)
-    t = time.time()
-    res["simplified"] = {
-        "DiffGrasp, guidance, dense object motion": res["test_objects"]["DiffGrasp, guidance (fast, default)"],
-        "DiffGrasp, guidance, 6 keyframes + slerp": evaluate(a.data, "test_objects", model=a.model, n_clips=a.clips,
-                                                              simplify=6),
-        "DiffGrasp, no guidance, 6 keyframes + slerp": evaluate(a.data, "test_objects", model=a.model, n_clips=a.clips,
-                                                                 simplify=6, guidance=False),
-    }
-    print(f"simplified: {time.time() - t:.0f} s", flush=True)
+        if gt not in res[split]:
+            res[split][gt] = ground_truth_plausibility(a.data, split, a.clips)
+    main_row = "DiffGrasp, guidance (fast, default)"
+    if not a.tables_only and "test_objects" in a.splits and not any(k in "simplified" for k in a.skip) \
+            and main_row in res.get("test_objects", {}):
+        t = time.time()
+        res["simplified"] = {
+            "DiffGrasp, guidance, dense object motion": res["test_objects"][main_row],
+            "DiffGrasp, guidance, 6 keyframes + slerp": evaluate(a.data, "test_objects", model=a.model,
+                                                                  n_clips=a.clips, simplify=6),
+            "DiffGrasp, no guidance, 6 keyframes + slerp": evaluate(a.data, "test_objects", model=a.model,
+                                                                     n_clips=a.clips, simplify=6, guidance=False),
+        }
+        print(f"simplified: {time.time() - t:.0f} s", flush=True)
     Path(a.json).write_text(json.dumps(res, indent=1))
     md = []
     for split, title in (("test_objects", "Unseen objects"), ("test_subjects", "Unseen body shapes")):
         if split not in res:
             continue
+        res[split] = {**{k: v for k, v in res[split].items() if k != gt}, **({gt: res[split][gt]} if gt in res[split] else {})}
         rows = {k: v for k, v in res[split].items() if "contact_f1" in v}
         md += [f"### {title}: the paper's metrics (Table 1 layout)", "", table(rows, PAPER_KEYS, PAPER_HEAD), "",
                f"### {title}: plausibility and time", "",
                table(res[split], PLAUS_KEYS + ("seconds_per_10s",), PLAUS_HEAD + ("s per 10 s",)), ""]
-    md += ["### Simplified input (unseen objects)", "", table(res["simplified"], PAPER_KEYS, PAPER_HEAD), ""]
+    if "simplified" in res:
+        md += ["### Simplified input (unseen objects)", "", table(res["simplified"], PAPER_KEYS, PAPER_HEAD), ""]
     Path(a.md).write_text("\n".join(md))
     print("\n".join(md))
 

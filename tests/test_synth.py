@@ -104,3 +104,30 @@ def test_switching_hands_through_the_table(body, monkeypatch):
     on_first, on_second = np.nonzero(c[:, first])[0], np.nonzero(c[:, 1 - first])[0]
     assert len(on_first) > 10 and len(on_second) > 10 and on_first.mean() < on_second.mean()
     assert info["sliding_mm_s"] < 1.0 and info["support"] == 1.0
+
+
+def test_same_hand_regrasp(body, monkeypatch):
+    """Put down, let go and take again with the same hand: two contact intervals of one hand with
+    a gap in which the object rests; it moves only while held."""
+    from diffgrasp_core.data import synth as S
+
+    monkeypatch.setattr(S, "SWITCH_SHARE", 0.0)
+    monkeypatch.setattr(S, "HANDOVER_SHARE", 0.0)
+    monkeypatch.setattr(S, "REGRASP_SHARE", 1.0)
+    cat = catalogue()
+    m = catalogue_mesh("ycb_017_orange")
+    geoms = {"ycb_017_orange": object_from_arrays(m.vertices, m.faces, "ycb_017_orange")}
+    (clip, info), = S.make_clips([3], 9, body, {"ycb_017_orange": cat["ycb_017_orange"]}, geoms)
+    assert clip is not None, info
+    assert info["program"] == "regrasp" and clip.extra["hands"] in ("left", "right")
+    h = 0 if clip.extra["hands"] == "left" else 1
+    c = clip.contact
+    assert not c[:, 1 - h].any()
+    on = np.nonzero(c[:, h])[0]
+    gaps = np.nonzero(np.diff(on) > 1)[0]
+    assert len(gaps) == 1, "one hand, two grasps"
+    lo, hi = on[gaps[0]], on[gaps[0] + 1]
+    assert hi - lo > 8  # released for more than half a second
+    still = np.linalg.norm(np.diff(clip.obj_transl[lo + 2:hi - 1], axis=0), axis=1)
+    assert still.max() < 1e-4  # resting on the table while nobody holds it
+    assert info["sliding_mm_s"] < 1.0 and info["support"] == 1.0

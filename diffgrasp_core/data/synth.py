@@ -3,7 +3,8 @@
 One clip = an object resting on a table, a body (one of 10 fixed subjects) reaching for it,
 grasping it (SDF-closed fingers, the wrist fixed in the object's frame while held), moving it by
 a program (lift and place, carry, to the mouth, inspect, shake, pour; two hands for large
-objects), putting it back, releasing and retreating; whole-body IK over all frames; a quality
+objects; hand-over, switch of hands, or release and regrasp by the same hand), putting it back,
+releasing and retreating; whole-body IK over all frames; a quality
 gate on plausibility metrics. Clips are deterministic per (seed, index), written one file each
 (resumable: existing clips are skipped), in parallel over processes.
 """
@@ -28,13 +29,14 @@ from .hand import RELAXED, FINGERS, HandGeometry, joint_axes, synthesize_grasp
 from .ik import IKTargets, initial_stance, solve_ik
 from .objects import HELD_OUT, HOLLOW, catalogue, catalogue_mesh, grasp_mesh
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # 2: the same-hand "regrasp" program
 FPS = 15.0
 N_SUBJECTS = 10
 TEST_SUBJECTS = ("s9", "s10")
 PROGRAMS = ("lift_place", "carry", "to_mouth", "inspect", "shake", "pour")
 HANDOVER_SHARE = 0.15
 SWITCH_SHARE = 0.12
+REGRASP_SHARE = 0.12  # put down, let go, take it again with the same hand
 J = fmt.JOINT_INDEX
 
 
@@ -234,6 +236,52 @@ def _switch_keys(rng, P0: np.ndarray, t0: float, ref: dict, first: str, off: np.
     return keys, t_a_release, t_b, t, M
 
 
+def _regrasp_keys(rng, P0: np.ndarray, t0: float, ref: dict, hand: str, off: np.ndarray):
+    """Lift, put it down again nearby (turned a little), let go, wait with the hand backed off,
+    take it again with the same grasp, lift it and put it down. Returns (keys, the release, the
+    second grasp, end time)."""
+    R0, c0 = P0[:3, :3], P0[:3, 3]
+    keys = [(t0, P0)]
+    t = t0 + rng.uniform(0.15, 0.3)
+    keys.append((t, P0))
+    t += rng.uniform(0.6, 1.0)
+    keys.append((t, _T(R0, c0 + np.array([0, 0, rng.uniform(0.1, 0.25)]))))
+    mid = c0 + np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.06, 0.06), 0])
+    Rm = _rot([0, 0, 1], rng.uniform(-0.6, 0.6)) @ R0
+    t += rng.uniform(0.7, 1.1)
+    keys.append((t, _T(Rm, mid + np.array([0, 0, 0.06]))))
+    t += rng.uniform(0.4, 0.6)
+    M = _T(Rm, mid)
+    keys.append((t, M))
+    t_release = t + rng.uniform(0.1, 0.2)
+    t_again = t_release + rng.uniform(0.9, 1.5)
+    t = t_again + rng.uniform(0.15, 0.3)
+    keys.append((t, M))
+    t += rng.uniform(0.6, 1.0)
+    keys.append((t, _T(Rm, mid + np.array([0, 0, rng.uniform(0.12, 0.3)]))))
+    place = c0 + np.array([rng.uniform(-0.12, 0.12), rng.uniform(-0.06, 0.06), 0])
+    Rp = _rot([0, 0, 1], rng.uniform(-0.4, 0.4)) @ Rm
+    t += rng.uniform(0.7, 1.1)
+    keys.append((t, _T(Rp, place + np.array([0, 0, 0.06]))))
+    t += rng.uniform(0.4, 0.6)
+    keys.append((t, _T(Rp, place)))
+    return keys, t_release, t_again, t
+
+
+def intervals(timing_h) -> list[tuple]:
+    """A hand's timing: one (t_pre, t_grasp, t_release, retreat) or a list of them (the same hand
+    grasping again); returned as a list."""
+    return list(timing_h) if isinstance(timing_h, list) else [tuple(timing_h)]
+
+
+def held_mask(times: np.ndarray, timing_h) -> np.ndarray:
+    """Frames a hand holds the object: inside any of its grasp intervals."""
+    m = np.zeros(len(times), bool)
+    for _, tg_, tr, _ in intervals(timing_h):
+        m |= (times >= tg_) & (times <= tr)
+    return m
+
+
 def _second_grasp(body, betas, second, prim, first, H, ref, sdf, extent, grasp_class, rng):
     """The receiving hand's grasp in a hand-over: from the side the first palm leaves free (or
     over the top), its fingers stopping on the first hand as on the object (no overlap)."""
@@ -340,7 +388,8 @@ def hand_targets(times: np.ndarray, P: np.ndarray, grasps: dict, timing: dict, h
     """IK targets of both hands over a clip: wrist positions/rotations (T, 2, 3) / (T, 2, 3, 3),
     weights (T, 2) and finger poses (T, 30, 3). A hand with a grasp rests, reaches (through a
     pre-grasp pose 8 cm back), holds the object-frame grasp on the object poses P (T, 4, 4),
-    releases and retreats by ``timing[hand]`` = (t_pre, t_grasp, t_release, retreat); its
+    releases and retreats by ``timing[hand]`` = (t_pre, t_grasp, t_release, retreat) or a list of
+    them (the same hand grasping again: between two it backs off to the pre-grasp pose); its
     fingers open, close over 0.2 s at the grasp, open at the release and relax. A hand without
     one hangs relaxed."""
     T = len(times)
@@ -356,13 +405,19 @@ def hand_targets(times: np.ndarray, P: np.ndarray, grasps: dict, timing: dict, h
         if side not in grasps:
             continue
         gr = grasps[side]
-        t_pre, t_grasp_h, t_release_h, retreat = timing[side]
+        ivs = intervals(timing[side])
+        t_pre, t_grasp_h = ivs[0][:2]
+        t_release_h, retreat = ivs[-1][2], ivs[-1][3]
         hh = held_h[side]
         G = _T(gr.R_ow, gr.t_ow)
         W_hold = P @ G  # (T, 4, 4) wrist in the world while held
         n_obj = gr.R_ow @ np.array([0, -1.0, 0])
         back = _T(np.eye(3), -0.08 * n_obj + np.array([0, 0, 0.03]))  # pre-grasp: 8 cm back, 3 cm up
-        f_on, f_off = int(np.argmax(hh)), int(len(hh) - 1 - np.argmax(hh[::-1]))
+        on_off = []
+        for _, tg_, tr, _ in ivs:
+            m = (times >= tg_) & (times <= tr)
+            on_off.append((int(np.argmax(m)), int(len(m) - 1 - np.argmax(m[::-1]))))
+        f_on, f_off = on_off[0][0], on_off[-1][1]
         rest_w = wrist0[0, hi].numpy()
         idle_h = idle0 if side == first else max(idle0, t_pre - 1.0)
         k_app = [(idle_h, rest_w), (t_pre, P[f_on] @ back @ G), (t_grasp_h, W_hold[f_on])]
@@ -371,6 +426,12 @@ def hand_targets(times: np.ndarray, P: np.ndarray, grasps: dict, timing: dict, h
         app = times < t_grasp_h
         ret = times > t_release_h
         Wt[app] = interpolate_keys(k_app, times[app])
+        for k in range(len(ivs) - 1):  # between two grasps: back off, wait, come back
+            tr, (tp2, tg2) = ivs[k][2], ivs[k + 1][:2]
+            a, b = on_off[k][1], on_off[k + 1][0]
+            gap = (times > tr) & (times < tg2)
+            Wt[gap] = interpolate_keys([(tr, W_hold[a]), (tr + 0.3, P[a] @ back @ G), (tp2, P[b] @ back @ G),
+                                        (tg2, W_hold[b])], times[gap])
         Wt[hh] = W_hold[hh]
         Wt[ret] = interpolate_keys(k_ret, times[ret])
         wpos[:, hi] = torch.as_tensor(Wt[:, :3, 3], dtype=torch.float32)
@@ -380,19 +441,24 @@ def hand_targets(times: np.ndarray, P: np.ndarray, grasps: dict, timing: dict, h
         wgt[times < idle_h] = 0
         wgt[times > t_release_h + retreat] = 0
         ww[:, hi] = torch.as_tensor(wgt, dtype=torch.float32)
-        # fingers: open while reaching, close over 0.2 s at the grasp, open at release, relax after
+        # fingers: open while reaching, close over 0.2 s at each grasp, open at each release,
+        # relax after the last
         open_ = np.array([0.15, 0.15, 0.1] * 4 + [-0.2, 0.1, 0.1])
         grasp_th = np.linalg.norm(gr.fingers, axis=1) * np.sign((gr.fingers * axes).sum(1))
         th = np.zeros((T, 15))
         for f, tt in enumerate(times):
+            k = max((i for i, iv in enumerate(ivs) if tt >= iv[1] - 0.2), default=None)
             if tt < t_pre:
                 w = _minjerk((tt - idle_h) / max(t_pre - idle_h, 1e-6))
                 th[f] = relaxed * (1 - w) + open_ * w
-            elif tt < t_grasp_h - 0.2:
+            elif k is None:
                 th[f] = open_
-            elif tt <= t_release_h:
-                w = _minjerk((tt - (t_grasp_h - 0.2)) / 0.2)
+            elif tt <= ivs[k][2]:
+                w = _minjerk((tt - (ivs[k][1] - 0.2)) / 0.2)
                 th[f] = open_ * (1 - w) + grasp_th * w
+            elif k < len(ivs) - 1:  # let go, the next grasp comes
+                w = _minjerk((tt - ivs[k][2]) / 0.25)
+                th[f] = grasp_th * (1 - w) + open_ * w
             else:
                 w = _minjerk((tt - t_release_h) / 0.25)
                 w2 = _minjerk((tt - t_release_h - 0.25) / max(retreat - 0.25, 1e-6))
@@ -438,6 +504,8 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
         elif u > 1 - SWITCH_SHARE:
             program = "switch"  # put down and released by one hand, picked up again by the other
             hands = (hands[0], "left" if hands[0] == "right" else "right")
+        elif u > 1 - SWITCH_SHARE - REGRASP_SHARE:
+            program = "regrasp"  # put down, released and taken again by the same hand
     info.update(object=oid, subject=f"s{sub + 1}", hands=list(hands), program=program, table_h=table_h)
 
     # grasps in the object frame
@@ -500,6 +568,10 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
         t_release = t_place + rng.uniform(0.1, 0.25)
         timing[first] = (t_grasp - 0.3, t_grasp, t_a_release, rng.uniform(0.7, 1.0))
         timing[second] = (t_b - 0.3, t_b, t_release, rng.uniform(0.7, 1.1))
+    elif program == "regrasp":
+        keys, t_let_go, t_again, t_place = _regrasp_keys(rng, P0, t_grasp, ref, first, off)
+        t_release = t_place + rng.uniform(0.1, 0.25)
+        timing[first] = [(t_grasp - 0.3, t_grasp, t_let_go, 0.0), (t_again - 0.3, t_again, t_release, rng.uniform(0.7, 1.1))]
     else:
         keys, t_place, shake = _program_keys(rng, program, P0, t_grasp, ref, first, off)
         t_release = t_place + rng.uniform(0.1, 0.25)
@@ -507,7 +579,7 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
         for h in hands:
             timing[h] = (t_grasp - 0.3, t_grasp, t_release, retreat)
     info["grasp"] = {h: {"kind": gr.kind, "contacts": gr.contacts, "pen_mm": gr.penetration * 1000} for h, gr in grasps.items()}
-    t_end = max(tr + rt for _, _, tr, rt in timing.values()) + rng.uniform(0.2, 0.5)
+    t_end = max(intervals(v)[-1][2] + intervals(v)[-1][3] for v in timing.values()) + rng.uniform(0.2, 0.5)
     if t_end > 12.0:
         info["reject"] = "too long"
         return None, info
@@ -519,7 +591,7 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
         m = (times > ts) & (times < te)
         env = np.sin(np.pi * (times[m] - ts) / (te - ts)) ** 2
         P[m, :3, 3] += (amp * env * np.sin(2 * np.pi * freq * (times[m] - ts)))[:, None] * d
-    held_h = {h: (times >= tg_) & (times <= tr) for h, (_, tg_, tr, _) in timing.items()}
+    held_h = {h: held_mask(times, v) for h, v in timing.items()}
     held = np.any(np.stack(list(held_h.values())), 0)
 
     wpos, wrot, ww, hands_aa = hand_targets(times, P, grasps, timing, held_h, wrist0, first, idle0, rng)
