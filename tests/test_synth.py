@@ -87,17 +87,24 @@ def test_open_containers_are_grasped_on_their_plugged_hull(body):
     assert hull.exact_sdf(v).min() > -0.0025  # no finger inside the hull, so none in the cup
 
 
-def test_switching_hands_through_the_table(body, monkeypatch):
-    """Release and regrasp with the other hand: one hand holds, then nobody, then the other."""
+def _orange_clip(body, monkeypatch, switch: float, regrasp: float):
+    """Attempt 3 of seed 9 on the YCB orange, with the program shares forced (no hand-overs)."""
     from diffgrasp_core.data import synth as S
 
-    monkeypatch.setattr(S, "SWITCH_SHARE", 1.0)
+    monkeypatch.setattr(S, "SWITCH_SHARE", switch)
     monkeypatch.setattr(S, "HANDOVER_SHARE", 0.0)
+    monkeypatch.setattr(S, "REGRASP_SHARE", regrasp)
     cat = catalogue()
     m = catalogue_mesh("ycb_017_orange")
     geoms = {"ycb_017_orange": object_from_arrays(m.vertices, m.faces, "ycb_017_orange")}
     (clip, info), = S.make_clips([3], 9, body, {"ycb_017_orange": cat["ycb_017_orange"]}, geoms)
     assert clip is not None, info
+    return clip, info
+
+
+def test_switching_hands_through_the_table(body, monkeypatch):
+    """Release and regrasp with the other hand: one hand holds, then nobody, then the other."""
+    clip, info = _orange_clip(body, monkeypatch, switch=1.0, regrasp=0.0)
     assert info["program"] == "switch" and clip.extra["hands"] in ("left+right", "right+left")
     first = 0 if clip.extra["hands"].startswith("left") else 1
     c = clip.contact
@@ -109,16 +116,7 @@ def test_switching_hands_through_the_table(body, monkeypatch):
 def test_same_hand_regrasp(body, monkeypatch):
     """Put down, let go and take again with the same hand: two contact intervals of one hand with
     a gap in which the object rests; it moves only while held."""
-    from diffgrasp_core.data import synth as S
-
-    monkeypatch.setattr(S, "SWITCH_SHARE", 0.0)
-    monkeypatch.setattr(S, "HANDOVER_SHARE", 0.0)
-    monkeypatch.setattr(S, "REGRASP_SHARE", 1.0)
-    cat = catalogue()
-    m = catalogue_mesh("ycb_017_orange")
-    geoms = {"ycb_017_orange": object_from_arrays(m.vertices, m.faces, "ycb_017_orange")}
-    (clip, info), = S.make_clips([3], 9, body, {"ycb_017_orange": cat["ycb_017_orange"]}, geoms)
-    assert clip is not None, info
+    clip, info = _orange_clip(body, monkeypatch, switch=0.0, regrasp=1.0)
     assert info["program"] == "regrasp" and clip.extra["hands"] in ("left", "right")
     h = 0 if clip.extra["hands"] == "left" else 1
     c = clip.contact

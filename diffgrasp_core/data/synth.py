@@ -204,68 +204,45 @@ def _handover_keys(rng, P0: np.ndarray, t0: float, ref: dict, first: str, off: n
     return keys, t_b, t, H
 
 
-def _switch_keys(rng, P0: np.ndarray, t0: float, ref: dict, first: str, off: np.ndarray):
-    """Lift with the first hand, put it down nearer the middle, let go; the other hand picks it
-    up there, lifts it and puts it down on its own side. Returns (keys, first hand's release,
-    second hand's grasp, end time, the put-down pose in the middle)."""
+def _retake_keys(rng, P0: np.ndarray, t0: float, other_hand: bool):
+    """Lift, put it down and let go; a hand takes it there again, lifts it and puts it down.
+    ``other_hand`` (the "switch" program): put down nearer the middle, the other hand arrives as
+    the first leaves and puts it down on its own side. Otherwise ("regrasp"): put down nearby,
+    turned a little; the same hand backs off, waits and takes it again, and puts it down nearby.
+    Returns (keys, the release, the second grasp, end time, the put-down pose)."""
     R0, c0 = P0[:3, :3], P0[:3, 3]
     keys = [(t0, P0)]
     t = t0 + rng.uniform(0.15, 0.3)
     keys.append((t, P0))
     t += rng.uniform(0.6, 1.0)
     keys.append((t, _T(R0, c0 + np.array([0, 0, rng.uniform(0.1, 0.25)]))))
-    mid = np.array([c0[0] * rng.uniform(0.0, 0.4), c0[1] + rng.uniform(-0.05, 0.05), c0[2]])
-    Rm = _rot([0, 0, 1], rng.uniform(-0.5, 0.5)) @ R0
-    t += rng.uniform(0.7, 1.1)
-    keys.append((t, _T(Rm, mid + np.array([0, 0, 0.06]))))
-    t += rng.uniform(0.4, 0.6)
-    M = _T(Rm, mid)
-    keys.append((t, M))
-    t_a_release = t + rng.uniform(0.1, 0.2)
-    t_b = t_a_release + rng.uniform(0.5, 0.9)  # the other hand arrives as the first leaves
-    t = t_b + rng.uniform(0.15, 0.3)
-    keys.append((t, M))
-    t += rng.uniform(0.6, 1.0)
-    keys.append((t, _T(Rm, mid + np.array([0, 0, rng.uniform(0.1, 0.25)]))))
-    place = np.array([-c0[0] + rng.uniform(-0.05, 0.05), c0[1] + rng.uniform(-0.05, 0.05), c0[2]])
-    Rp = _rot([0, 0, 1], rng.uniform(-0.4, 0.4)) @ Rm
-    t += rng.uniform(0.7, 1.1)
-    keys.append((t, _T(Rp, place + np.array([0, 0, 0.06]))))
-    t += rng.uniform(0.4, 0.6)
-    keys.append((t, _T(Rp, place)))
-    return keys, t_a_release, t_b, t, M
-
-
-def _regrasp_keys(rng, P0: np.ndarray, t0: float, ref: dict, hand: str, off: np.ndarray):
-    """Lift, put it down again nearby (turned a little), let go, wait with the hand backed off,
-    take it again with the same grasp, lift it and put it down. Returns (keys, the release, the
-    second grasp, end time)."""
-    R0, c0 = P0[:3, :3], P0[:3, 3]
-    keys = [(t0, P0)]
-    t = t0 + rng.uniform(0.15, 0.3)
-    keys.append((t, P0))
-    t += rng.uniform(0.6, 1.0)
-    keys.append((t, _T(R0, c0 + np.array([0, 0, rng.uniform(0.1, 0.25)]))))
-    mid = c0 + np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.06, 0.06), 0])
-    Rm = _rot([0, 0, 1], rng.uniform(-0.6, 0.6)) @ R0
+    if other_hand:
+        mid = np.array([c0[0] * rng.uniform(0.0, 0.4), c0[1] + rng.uniform(-0.05, 0.05), c0[2]])
+    else:
+        mid = c0 + np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.06, 0.06), 0])
+    turn = 0.5 if other_hand else 0.6
+    Rm = _rot([0, 0, 1], rng.uniform(-turn, turn)) @ R0
     t += rng.uniform(0.7, 1.1)
     keys.append((t, _T(Rm, mid + np.array([0, 0, 0.06]))))
     t += rng.uniform(0.4, 0.6)
     M = _T(Rm, mid)
     keys.append((t, M))
     t_release = t + rng.uniform(0.1, 0.2)
-    t_again = t_release + rng.uniform(0.9, 1.5)
+    t_again = t_release + (rng.uniform(0.5, 0.9) if other_hand else rng.uniform(0.9, 1.5))
     t = t_again + rng.uniform(0.15, 0.3)
     keys.append((t, M))
     t += rng.uniform(0.6, 1.0)
-    keys.append((t, _T(Rm, mid + np.array([0, 0, rng.uniform(0.12, 0.3)]))))
-    place = c0 + np.array([rng.uniform(-0.12, 0.12), rng.uniform(-0.06, 0.06), 0])
+    keys.append((t, _T(Rm, mid + np.array([0, 0, rng.uniform(0.1, 0.25)]))))
+    if other_hand:
+        place = np.array([-c0[0] + rng.uniform(-0.05, 0.05), c0[1] + rng.uniform(-0.05, 0.05), c0[2]])
+    else:
+        place = c0 + np.array([rng.uniform(-0.12, 0.12), rng.uniform(-0.06, 0.06), 0])
     Rp = _rot([0, 0, 1], rng.uniform(-0.4, 0.4)) @ Rm
     t += rng.uniform(0.7, 1.1)
     keys.append((t, _T(Rp, place + np.array([0, 0, 0.06]))))
     t += rng.uniform(0.4, 0.6)
     keys.append((t, _T(Rp, place)))
-    return keys, t_release, t_again, t
+    return keys, t_release, t_again, t, M
 
 
 def intervals(timing_h) -> list[tuple]:
@@ -554,7 +531,7 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
         timing[first] = (t_grasp - 0.3, t_grasp, t_b + rng.uniform(0.3, 0.5), rng.uniform(0.7, 1.0))
         timing[second] = (t_b - 0.3, t_b, t_release, rng.uniform(0.7, 1.1))
     elif program == "switch":
-        keys, t_a_release, t_b, t_place, M = _switch_keys(rng, P0, t_grasp, ref, first, off)
+        keys, t_a_release, t_b, t_place, M = _retake_keys(rng, P0, t_grasp, other_hand=True)
         second = hands[1]
         hand_b = HandGeometry(body, betas, second)
         sh = ref["shoulder"][second]
@@ -569,7 +546,7 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
         timing[first] = (t_grasp - 0.3, t_grasp, t_a_release, rng.uniform(0.7, 1.0))
         timing[second] = (t_b - 0.3, t_b, t_release, rng.uniform(0.7, 1.1))
     elif program == "regrasp":
-        keys, t_let_go, t_again, t_place = _regrasp_keys(rng, P0, t_grasp, ref, first, off)
+        keys, t_let_go, t_again, t_place, _ = _retake_keys(rng, P0, t_grasp, other_hand=False)
         t_release = t_place + rng.uniform(0.1, 0.25)
         timing[first] = [(t_grasp - 0.3, t_grasp, t_let_go, 0.0), (t_again - 0.3, t_again, t_release, rng.uniform(0.7, 1.1))]
     else:
@@ -579,7 +556,7 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
         for h in hands:
             timing[h] = (t_grasp - 0.3, t_grasp, t_release, retreat)
     info["grasp"] = {h: {"kind": gr.kind, "contacts": gr.contacts, "pen_mm": gr.penetration * 1000} for h, gr in grasps.items()}
-    t_end = max(intervals(v)[-1][2] + intervals(v)[-1][3] for v in timing.values()) + rng.uniform(0.2, 0.5)
+    t_end = max(iv[2] + iv[3] for iv in (intervals(v)[-1] for v in timing.values())) + rng.uniform(0.2, 0.5)
     if t_end > 12.0:
         info["reject"] = "too long"
         return None, info
