@@ -30,6 +30,7 @@ from .data.clips import _slerp
 from .guidance import check_cancel
 from .representation import CanonicalFrame, GENDER_INDEX
 from .rotations import (matrix_to_axis_angle, matrix_to_quaternion, quaternion_to_matrix)
+from . import grasp_lock
 from .sampling import FPS, SAMPLERS, BaselineSampler, Sampler, SamplerConfig, Scene, quick_scores
 
 REPO = Path(__file__).resolve().parents[1]
@@ -452,6 +453,12 @@ def generate(req: GraspRequest, progress=None, cancel: threading.Event | None = 
     res = sampler.sample(scene, seeds, progress=lambda f, s: report(0.05 + 0.85 * f, s), cancel=cancel)
     timings.update({f"sample_{k}": v for k, v in res.timings.items()})
     timings["sample"] = time.perf_counter() - t1
+    plans = [None] * len(seeds)
+    if cfg.lock and cfg.guidance and baseline is None:
+        report(0.9, "grasp lock")
+        t1 = time.perf_counter()
+        plans = grasp_lock.lock_result(scene, res, cancel)
+        timings["lock"] = time.perf_counter() - t1
     report(0.9, "ranking")
     t1 = time.perf_counter()
     scores = quick_scores(scene, res)
@@ -460,9 +467,9 @@ def generate(req: GraspRequest, progress=None, cancel: threading.Event | None = 
     motions = []
     for rank, i in enumerate(order):
         check_cancel(cancel)
-        m = _to_request_frames(res, i, scene, t15, times, frames, req.fps, R, t, betas, gender, body)
+        m = _to_request_frames(res, i, scene, t15, times, frames, req.fps, R, t, betas, gender, body, plans[i])
         m.seed, m.score = seeds[i], scores[i]
-        m.warnings = list(warnings)
+        m.warnings = list(warnings) + m.warnings
         motions.append(m)
     report(0.93, "metrics")
     t1 = time.perf_counter()
@@ -476,11 +483,22 @@ def generate(req: GraspRequest, progress=None, cancel: threading.Event | None = 
     return best
 
 
-def _to_request_frames(res, i, scene, t15, times, frames, fps, R, t, betas, gender, body) -> GraspMotion:
-    """Candidate i at 15 Hz -> the request's frames (positions linearly, rotations slerp)."""
+def _to_request_frames(res, i, scene, t15, times, frames, fps, R, t, betas, gender, body, plan=None) -> GraspMotion:
+    """Candidate i at 15 Hz -> the request's frames (positions linearly, rotations slerp); with
+    a grasp-lock plan, the held hands are locked again at the request's own frames (exact there)."""
     rm = res.rotmats[i].numpy().astype(np.float64)  # (L, 55, 3, 3)
     tr = res.transl[i].numpy().astype(np.float64)
     Rm, trm = interpolate_poses(rm, tr, t15, times)
+    notes = []
+    if plan is not None:
+        Rm_t, rep = grasp_lock.apply(body, torch.as_tensor(betas), torch.as_tensor(Rm), torch.as_tensor(trm),
+                                     torch.as_tensor(R), torch.as_tensor(t), plan.at(t15, times))
+        Rm = Rm_t.numpy()
+        for h, name in ((0, "left"), (1, "right")):
+            n = rep["released_frames"][h]
+            if n:
+                notes.append(f"the {name} hand cannot reach where the object goes in {n} of its {rep['locked_frames'][h]} "
+                             "holding frames and follows it loosely there: a start closer to the object's path may help")
     poses = matrix_to_axis_angle(torch.as_tensor(Rm)).numpy().reshape(len(times), -1)
     # contact per frame from the 15 Hz result (hand within 1 cm of the surface), nearest frame
     ids = {h: body.vertex_set(n) for h, n in ((0, "left_hand"), (1, "right_hand"))}
@@ -496,7 +514,7 @@ def _to_request_frames(res, i, scene, t15, times, frames, fps, R, t, betas, gend
     P[:, :3, :3], P[:, :3, 3] = R, t
     name = Path(body.data_path).name if getattr(body, "data_path", None) else "body"
     return GraspMotion(fps=float(fps), frames=np.asarray(frames), trans=trm, poses=poses, betas=betas, gender=gender,
-                       contact=con[near], object_poses=P, body_model=name, seed=0)
+                       contact=con[near], object_poses=P, body_model=name, seed=0, warnings=notes)
 
 
 def motion_geometry(body: BodyModel, poses: np.ndarray, trans: np.ndarray, betas: np.ndarray, geom: ObjectGeometry,

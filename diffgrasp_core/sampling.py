@@ -50,6 +50,7 @@ class SamplerConfig:
     cache_kv: bool = True  # cross-attention keys/values of the conditions computed once per window
     overlap: int = 10  # frames shared with the previous window in long clips
     blend_frames: int = 0  # of those, the last ones are sampled freely and cross-faded (0: all imposed)
+    lock: bool = False  # after sampling, held hands move rigidly with the object (grasp_lock.py; our addition)
     guide: GuidanceConfig = GuidanceConfig()
 
     def replace(self, **kw) -> "SamplerConfig":
@@ -68,9 +69,9 @@ PAPER = SamplerConfig(name="paper", steps=1000, eta=1.0, guide_at=50, blend=True
 # cross-attention keys/values, one combined guidance loop (each term on its own parameters) at a
 # larger rate on vertex subsets, the grasp (wrist and hand shape) held at its segment-mean pose,
 # G_HO free to move the contact arm, and long-clip windows whose last 5 overlap frames are
-# sampled freely and cross-faded.
+# sampled freely and cross-faded; then the grasp lock (held hands follow the object rigidly).
 FAST = SamplerConfig(name="fast", steps=50, eta=1.0, guide_at=50, blend=True, bf16=None, reguide_last=False,
-                     blend_frames=5,
+                     blend_frames=5, lock=True,
                      guide=GuidanceConfig(gs_iters=30, gs_lr=3e-3, ho_iters=30, ho_lr=3e-3, feet_iters=30, feet_lr=3e-3,
                                           lambda_ho=1.0, smooth_weight=30.0, combined=True, gs_anchor="mean",
                                           ho_arm=True, gs_fingers=10.0))
