@@ -83,6 +83,8 @@ class DiffGraspSettings(bpy.types.PropertyGroup):
     guide_gs: BoolProperty(name="Grasp stabilisation", default=True)
     guide_ho: BoolProperty(name="Hand-object", default=True)
     guide_feet: BoolProperty(name="Feet", default=True)
+    lock_grasp: BoolProperty(name="Lock hands to the object", default=True,
+                             description="Held hands move rigidly with the object (no sliding); the fast sampler only")
     seed: IntProperty(name="Seed", default=0, min=0)
     candidates: IntProperty(name="Candidates", default=1, min=1, max=16,
                             description="Generate several and keep the most plausible")
@@ -92,8 +94,8 @@ class DiffGraspSettings(bpy.types.PropertyGroup):
 
 
 def _settings_dict(op) -> dict:
-    keys = ("frame_start", "frame_end", "body", "gender", "quality", "guide_gs", "guide_ho", "guide_feet", "seed",
-            "candidates", "replace")
+    keys = ("frame_start", "frame_end", "body", "gender", "quality", "guide_gs", "guide_ho", "guide_feet", "lock_grasp",
+            "seed", "candidates", "replace")
     d = {k: getattr(op, k) for k in keys}
     d["betas"] = tuple(op.betas)
     return d
@@ -131,6 +133,7 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
     guide_gs: BoolProperty(name="Grasp stabilisation", default=True)
     guide_ho: BoolProperty(name="Hand-object", default=True)
     guide_feet: BoolProperty(name="Feet", default=True)
+    lock_grasp: BoolProperty(name="Lock hands to the object", default=True)
     seed: IntProperty(name="Seed", default=0, min=0)
     candidates: IntProperty(name="Candidates", default=1, min=1, max=16)
     replace: BoolProperty(name="Replace previous", default=False)
@@ -243,7 +246,8 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
             self.frame_start = self.frame_end = -1
         else:
             self.frame_start, self.frame_end = s.frame_start, s.frame_end
-        for k in ("body", "gender", "quality", "guide_gs", "guide_ho", "guide_feet", "seed", "candidates", "replace"):
+        for k in ("body", "gender", "quality", "guide_gs", "guide_ho", "guide_feet", "lock_grasp", "seed", "candidates",
+                  "replace"):
             setattr(self, k, getattr(s, k))
         self.betas = s.betas
         self.start_empty = s.start_empty.name if s.start_empty else ""
@@ -376,6 +380,7 @@ class DIFFGRASP_PT_panel(bpy.types.Panel):
         g.prop(s, "guide_gs")
         g.prop(s, "guide_ho")
         g.prop(s, "guide_feet")
+        g.prop(s, "lock_grasp")
         row = lay.row()
         row.prop(s, "seed")
         row.prop(s, "candidates")

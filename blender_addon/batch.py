@@ -27,6 +27,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--candidates", type=int, default=1)
     ap.add_argument("--quality", choices=["FAST", "PAPER"], default="FAST")
+    ap.add_argument("--no-lock", action="store_true", help="leave held hands as sampled (no grasp lock)")
     ap.add_argument("--start-empty", default="", help="an Empty pinning the body's start")
     ap.add_argument("--model", default="", help="model folder (default: the bundled model)")
     ap.add_argument("--export-npz", default="", help="also write the motion as an SMPL-X .npz")
@@ -77,8 +78,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         res = bpy.ops.diffgrasp.generate_grasp(
             object_name=args.object, frame_start=args.frame_start, frame_end=args.frame_end, seed=args.seed,
-            candidates=args.candidates, quality=args.quality, start_empty=args.start_empty, model=args.model,
-            export_path=args.export_npz)
+            candidates=args.candidates, quality=args.quality, lock_grasp=not args.no_lock,
+            start_empty=args.start_empty, model=args.model, export_path=args.export_npz)
     except RuntimeError as e:  # the operator's ERROR report
         print(f"error: {str(e).strip().splitlines()[-1].removeprefix('Error: ')}", file=sys.stderr)
         return 1

@@ -491,8 +491,8 @@ def _to_request_frames(res, i, scene, t15, times, frames, fps, R, t, betas, gend
     Rm, trm = interpolate_poses(rm, tr, t15, times)
     notes = []
     if plan is not None:
-        Rm_t, rep = grasp_lock.apply(body, torch.as_tensor(betas), torch.as_tensor(Rm), torch.as_tensor(trm),
-                                     torch.as_tensor(R), torch.as_tensor(t), plan.at(t15, times))
+        Rm_t, rep = grasp_lock.lock(body, torch.as_tensor(betas), torch.as_tensor(Rm), torch.as_tensor(trm),
+                                    torch.as_tensor(R), torch.as_tensor(t), scene.sdf, plan.at(t15, times))
         Rm = Rm_t.numpy()
         for h, name in ((0, "left"), (1, "right")):
             n = rep["released_frames"][h]

@@ -178,7 +178,8 @@ def _request_from_args(args):
         start=tuple(_parse_floats(args.start, "--start", 3)) if getattr(args, "start", None) else None,
         sampler=getattr(args, "sampler", "fast"), steps=getattr(args, "steps", None),
         guidance=not getattr(args, "no_guidance", False), samples=getattr(args, "samples", 1),
-        seed=getattr(args, "seed", 0), method=getattr(args, "method", "diffgrasp"))
+        seed=getattr(args, "seed", 0), method=getattr(args, "method", "diffgrasp"),
+        options={"lock": False} if getattr(args, "no_lock", False) else {})
 
 
 def _cmd_generate(args) -> int:
@@ -322,6 +323,8 @@ def build_parser() -> argparse.ArgumentParser:
     ge.add_argument("--sampler", choices=["fast", "paper"], default="fast",
                     help="fast (default) or paper: the authors' 1000-step sampler with their guidance schedule")
     ge.add_argument("--no-guidance", action="store_true", help="plain sampling, no reconstruction guidance")
+    ge.add_argument("--no-lock", action="store_true",
+                    help="leave held hands as sampled (by default they are locked to the object: no sliding)")
     ge.add_argument("--samples", type=int, default=1, help="candidates, ranked by plausibility (best -> OUT.npz)")
     ge.add_argument("--body-model", default=None, help="folder with your SMPL-X files (default: the free body)")
     ge.add_argument("--gender", default="neutral", help="neutral, male or female (with real SMPL-X files)")

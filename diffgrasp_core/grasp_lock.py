@@ -85,9 +85,10 @@ class LockPlan:
 
 def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
          obj_transl: torch.Tensor, sdf, contact_ids: dict, on_m: float = 0.01, gap: int = 2, min_len: int = 3,
-         ramp: int = 4) -> LockPlan:
+         ramp: int = 4, depen: bool = True) -> LockPlan:
     """The lock plan of one motion: rotmats (T, 55, 3, 3), transl (T, 3), the object's poses
-    (T, 3, 3), (T, 3) and SDF grid (object frame); ``contact_ids`` {hand: vertex ids v_s}."""
+    (T, 3, 3), (T, 3) and SDF grid (object frame); ``contact_ids`` {hand: vertex ids v_s}.
+    ``depen``: an anchor hand that still sinks into the object is moved out (``depenetrate``)."""
     T = rotmats.shape[0]
     b = betas.reshape(1, -1).float()
     hand_sets = {0: body.vertex_set("left_hand"), 1: body.vertex_set("right_hand")}
@@ -117,11 +118,12 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
             rr = (Rt.transpose(1, 2) @ G).numpy()
             rp = torch.einsum("tji,tj->ti", Rt, P - tt).numpy()
             ff = rotmats[:, FINGERS[h]].numpy()
-            centres = []
+            centres, shifts = [], []
             for a, z in ss:
                 k = a + int(np.argmin(score[a:z + 1]))
                 segs[h].append((a, z, k))
                 centres.append(k)
+                shifts.append(depenetrate(local[k, :nh], sdf) if depen else np.zeros(3))
             # every frame takes the anchor of its nearest segment; weights 1 inside, ramps outside
             frames = np.arange(T)
             dist = np.full((T, len(ss)), np.inf)
@@ -132,9 +134,38 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
             weight[:, h] = np.clip(1 - dn / (ramp + 1), 0, 1)
             kk = np.asarray(centres)[nearest]
             rel_rot[:, h] = rr[kk]
-            rel_pos[:, h] = rp[kk]
+            rel_pos[:, h] = rp[kk] + np.asarray(shifts)[nearest]
             fingers[:, h] = ff[kk]
     return LockPlan(weight, rel_rot, rel_pos, fingers, segs)
+
+
+def depenetrate(pts: torch.Tensor, sdf, allow: float = 0.002, iters: int = 4, max_shift: float = 0.03) -> np.ndarray:
+    """The translation (3,) that moves a hand (its object-frame vertices (N, 3)) out of the
+    object until no vertex is deeper than ``allow``: steps along the depth-weighted mean outward
+    normal of the vertices inside (the SDF's gradient), at most ``max_shift`` in all."""
+    p = pts.detach().float().clone()
+    shift = torch.zeros(3)
+    for _ in range(iters):
+        with torch.enable_grad():  # (plan runs under no_grad)
+            q = p.clone().requires_grad_(True)
+            d = sdf.query(q)
+            inside = d < -allow
+            if not bool(inside.any()):
+                break
+            (g,) = torch.autograd.grad((d * inside.float() * (-d.detach())).sum(), q)
+        n = g.sum(0)  # the depth-weighted sum of the SDF's gradients at the vertices inside: outward
+        if float(n.norm()) < 1e-9:
+            break
+        n = n / n.norm()
+        step = float(-d.detach().min()) - allow
+        new = shift + step * n
+        if float(new.norm()) > max_shift:
+            new = new * (max_shift / float(new.norm()))
+        p = p + (new - shift)
+        shift = new
+        if float(shift.norm()) >= max_shift - 1e-9:
+            break
+    return shift.numpy().astype(np.float64)
 
 
 def _rot_between(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -245,10 +276,64 @@ def apply(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: t
         rm, resid = _apply(body, betas, rotmats, transl, obj_rot, obj_transl, w2, lp)
         w = w2
     full = w >= 1 - 1e-9
-    report = {"locked_frames": [int((w[:, h] > 0).sum()) for h in (0, 1)],
+    report = {"weight": w, "locked_frames": [int((w[:, h] > 0).sum()) for h in (0, 1)],
               "released_frames": released,
               "residual_m": [float(resid[full[:, h], h].max()) if full[:, h].any() else 0.0 for h in (0, 1)]}
     return rm.to(rotmats.dtype), report
+
+
+def unsink(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
+           obj_transl: torch.Tensor, sdf, held: np.ndarray | None = None, allow: float = 0.002) -> tuple[torch.Tensor, dict]:
+    """Frames the lock does not hold fully (``held`` (T, 2) weights; None: no frame is held)
+    where a hand still sinks into the object deeper than ``allow``: the hand is moved out
+    (``depenetrate``, per frame, the shifts averaged over +-2 frames so the hand does not jitter)
+    by the same arm IK, its rotation and fingers unchanged. Returns rotmats and the frames moved."""
+    T = rotmats.shape[0]
+    held = np.zeros((T, 2)) if held is None else held
+    bdt = body.v_template.dtype
+    b = betas.reshape(1, -1).to(bdt)
+    Rt, tt = obj_rot.to(bdt), obj_transl.to(bdt)
+    weight = np.zeros((T, 2))
+    rel_rot = np.tile(np.eye(3), (T, 2, 1, 1))
+    rel_pos = np.zeros((T, 2, 3))
+    fingers = np.tile(np.eye(3), (T, 2, 15, 1, 1))
+    with torch.no_grad():
+        out = body(rotmats.to(bdt), b, transl.to(bdt), vertices=torch.cat([body.vertex_set("left_hand"),
+                                                                            body.vertex_set("right_hand")]))
+        local = torch.einsum("tji,tkj->tki", Rt, out.vertices - tt[:, None])
+        d = sdf.query(local)
+    nl = len(body.vertex_set("left_hand"))
+    for h, sl in ((0, slice(0, nl)), (1, slice(nl, None))):
+        frames = np.flatnonzero((d[:, sl].min(1).values.numpy() < -allow) & (held[:, h] < 1 - 1e-9))
+        if len(frames) == 0:
+            continue
+        shift = np.zeros((T, 3))
+        for k in frames:
+            shift[k] = depenetrate(local[k, sl], sdf, allow=allow)
+        pad = np.pad(shift, ((2, 2), (0, 0)))
+        smooth = np.mean(np.stack([pad[k:k + T] for k in range(5)]), 0)
+        smooth[frames] = np.where(np.linalg.norm(smooth[frames], axis=1, keepdims=True)
+                                  < np.linalg.norm(shift[frames], axis=1, keepdims=True), shift[frames], smooth[frames])
+        move = (np.linalg.norm(smooth, axis=1) > 1e-6) & (held[:, h] < 1 - 1e-9)
+        weight[move, h] = 1.0
+        G = out.transforms[:, CHAINS[h][3], :3, :3]
+        P = out.joints[:, CHAINS[h][3]]
+        rel_rot[:, h] = (Rt.transpose(1, 2) @ G).double().numpy()
+        rel_pos[:, h] = torch.einsum("tji,tj->ti", Rt, P - tt).double().numpy() + smooth
+        fingers[:, h] = rotmats[:, FINGERS[h]].double().numpy()
+    if not weight.any():
+        return rotmats.clone(), {"unsunk_frames": [0, 0]}
+    lp = LockPlan(weight, rel_rot, rel_pos, fingers, {})
+    rm, _ = _apply(body, betas, rotmats, transl, obj_rot, obj_transl, weight, lp)
+    return rm.to(rotmats.dtype), {"unsunk_frames": [int(weight[:, h].sum()) for h in (0, 1)]}
+
+
+def lock(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
+         obj_transl: torch.Tensor, sdf, lp: LockPlan) -> tuple[torch.Tensor, dict]:
+    """``apply`` the plan, then ``unsink`` the frames it does not hold."""
+    rm, rep = apply(body, betas, rotmats, transl, obj_rot, obj_transl, lp)
+    rm, rep2 = unsink(body, betas, rm, transl, obj_rot, obj_transl, sdf, rep.pop("weight"))
+    return rm, {**rep, **rep2}
 
 
 def lock_result(scene, res, cancel=None) -> list[LockPlan]:
@@ -261,7 +346,7 @@ def lock_result(scene, res, cancel=None) -> list[LockPlan]:
         check_cancel(cancel)
         lp = plan(scene.body, scene.betas, res.rotmats[i], res.transl[i], scene.obj_rot, scene.obj_transl, scene.sdf,
                   scene.hand_ids)
-        res.rotmats[i], _ = apply(scene.body, scene.betas, res.rotmats[i], res.transl[i], scene.obj_rot,
-                                  scene.obj_transl, lp)
+        res.rotmats[i], _ = lock(scene.body, scene.betas, res.rotmats[i], res.transl[i], scene.obj_rot,
+                                 scene.obj_transl, scene.sdf, lp)
         plans.append(lp)
     return plans

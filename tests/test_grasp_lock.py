@@ -121,3 +121,37 @@ def test_lock_lets_go_where_the_arm_cannot_reach(scene):
     # where it cannot reach, the arm keeps the model's own pose
     J = fmt.JOINT_INDEX
     assert torch.allclose(out[20:, J["right_elbow"]], rm[20:, J["right_elbow"]], atol=1e-6)
+
+
+def test_depenetrate_moves_a_sunken_hand_out_along_the_surface_normal():
+    import trimesh
+
+    m = trimesh.creation.box((0.1, 0.1, 0.1))
+    sdf = object_from_arrays(m.vertices, m.faces).sdf_grid(48)
+    rng = np.random.default_rng(1)
+    pts = torch.as_tensor(rng.uniform(-0.02, 0.02, (200, 3)), dtype=torch.float32)
+    pts[:, 0] = pts[:, 0].abs() + 0.04  # a blob over the +x face, its deepest point 1 cm inside
+    shift = grasp_lock.depenetrate(pts, sdf, allow=0.002)
+    assert shift[0] > 0.006 and abs(shift[1]) < 0.003 and abs(shift[2]) < 0.003
+    assert float(sdf.query(pts + torch.as_tensor(shift, dtype=torch.float32)).min()) > -0.003
+    assert np.allclose(grasp_lock.depenetrate(pts + 0.1, sdf), 0)  # nothing inside: no shift
+
+
+def test_unsink_moves_a_sunken_hand_out(scene):
+    body, rm, tr, R, t, sdf, ids = scene
+    hand = body.vertex_set("right_hand")
+
+    def deepest(r, tt):
+        with torch.no_grad():
+            v = body(r, torch.zeros(1, 10), tr, vertices=hand).vertices
+        return sdf.query(torch.einsum("tji,tkj->tki", R, v - tt[:, None])).min(1).values
+
+    t_in = t.clone()
+    with torch.no_grad():
+        centre = body(rm[:1], torch.zeros(1, 10), tr[:1], vertices=hand).vertices[0].mean(0)
+    t_in[6:] += 0.25 * (centre - t_in[6:]) / (centre - t_in[6:]).norm(dim=-1, keepdim=True) * 0.06  # 1.5 cm in
+    assert float(deepest(rm, t_in)[6:].max()) < -0.006
+    out, rep = grasp_lock.unsink(body, torch.zeros(10), rm, tr, R, t_in, sdf)
+    assert rep["unsunk_frames"][1] >= 18 and rep["unsunk_frames"][0] == 0
+    assert float(deepest(out, t_in)[6:].min()) > -0.004
+    assert torch.equal(out[:4], rm[:4])
