@@ -212,7 +212,9 @@ def test_bundled_model_holds_the_object_in_blender(bundled_geometry):
     assert bundled_geometry["held_share"] >= 0.9, bundled_geometry["held_share"]
 
 
-@pytest.mark.xfail(strict=True, reason="the interim bundled model sinks a hand up to ~2 cm into the object "
-                                       "(measured 2.1 cm); the target is 1 cm: models/MODEL_CARD.md")
 def test_bundled_model_never_sinks_more_than_1cm(bundled_geometry):
+    """The deepest hand vertex inside the object over the whole clip (the model alone sank up to
+    2.1 cm; the grasp lock's un-sinking brings it under 1 cm)."""
+    print("deepest hand vertex inside the object (cm):", bundled_geometry["deepest_cm"],
+          "held share:", bundled_geometry["held_share"])
     assert bundled_geometry["deepest_cm"] <= 1.0, bundled_geometry["deepest_cm"]
