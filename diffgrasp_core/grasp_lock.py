@@ -142,30 +142,32 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
 def depenetrate(pts: torch.Tensor, sdf, allow: float = 0.002, iters: int = 4, max_shift: float = 0.03) -> np.ndarray:
     """The translation (3,) that moves a hand (its object-frame vertices (N, 3)) out of the
     object until no vertex is deeper than ``allow``: steps along the depth-weighted mean outward
-    normal of the vertices inside (the SDF's gradient), at most ``max_shift`` in all."""
-    p = pts.detach().float().clone()
-    shift = torch.zeros(3)
+    normal of the vertices inside (the SDF's gradient), at most ``max_shift`` in all. Batched:
+    vertices (F, N, 3) -> shifts (F, 3), one per frame."""
+    single = pts.dim() == 2
+    p = pts.detach().float().reshape(-1, *pts.shape[-2:]).clone()
+    shift = torch.zeros(p.shape[0], 3)
+    active = torch.ones(p.shape[0], dtype=torch.bool)
     for _ in range(iters):
         with torch.enable_grad():  # (plan runs under no_grad)
             q = p.clone().requires_grad_(True)
-            d = sdf.query(q)
-            inside = d < -allow
+            d = sdf.query(q)  # (F, N)
+            inside = (d < -allow) & active[:, None]
             if not bool(inside.any()):
                 break
             (g,) = torch.autograd.grad((d * inside.float() * (-d.detach())).sum(), q)
-        n = g.sum(0)  # the depth-weighted sum of the SDF's gradients at the vertices inside: outward
-        if float(n.norm()) < 1e-9:
-            break
-        n = n / n.norm()
-        step = float(-d.detach().min()) - allow
-        new = shift + step * n
-        if float(new.norm()) > max_shift:
-            new = new * (max_shift / float(new.norm()))
-        p = p + (new - shift)
+        n = g.sum(1)  # the depth-weighted sum of the SDF's gradients at the vertices inside: outward
+        nn_ = n.norm(dim=-1, keepdim=True)
+        go = inside.any(1) & (nn_[:, 0] > 1e-9)
+        step = (-d.detach().min(1).values - allow).clamp_min(0)
+        new = shift + torch.where(go[:, None], n / nn_.clamp_min(1e-12) * step[:, None], torch.zeros_like(n))
+        over = new.norm(dim=-1, keepdim=True)
+        new = new * torch.clamp(max_shift / over.clamp_min(1e-12), max=1.0)
+        p = p + (new - shift)[:, None]
         shift = new
-        if float(shift.norm()) >= max_shift - 1e-9:
-            break
-    return shift.numpy().astype(np.float64)
+        active = go & (shift.norm(dim=-1) < max_shift - 1e-9)
+    out = shift.numpy().astype(np.float64)
+    return out[0] if single else out
 
 
 def _rot_between(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -308,8 +310,7 @@ def unsink(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: 
         if len(frames) == 0:
             continue
         shift = np.zeros((T, 3))
-        for k in frames:
-            shift[k] = depenetrate(local[k, sl], sdf, allow=allow)
+        shift[frames] = depenetrate(local[frames, sl], sdf, allow=allow)
         pad = np.pad(shift, ((2, 2), (0, 0)))
         smooth = np.mean(np.stack([pad[k:k + T] for k in range(5)]), 0)
         smooth[frames] = np.where(np.linalg.norm(smooth[frames], axis=1, keepdims=True)
