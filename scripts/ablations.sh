@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# The paper's ablations at one step count: six runs from scratch (the full loss as the reference,
+# without L_inter, without L_recon, without both, without L_inter + simple L_recon, without
+# PE^p), two at a time, then their rows (no guidance) on both test splits.
+#   bash scripts/ablations.sh DATA OUT STEPS [EVAL_JSON]
+# Resumable: run it again (with the same or a larger STEPS) and every run goes on from its last
+# checkpoint. Session 5 ran it with STEPS=500 on 2 CPU cores (docs/EVALUATION.md "Ablations").
+set -euo pipefail
+DATA=${1:?dataset folder}; OUT=${2:?runs folder}; STEPS=${3:?steps}; JSON=${4:-$OUT/ablations.json}
+cd "$(dirname "$0")/.."
+source scripts/_env.sh dev >/dev/null
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} MKL_NUM_THREADS=${MKL_NUM_THREADS:-1}
+mkdir -p "$OUT"
+C=(--data "$DATA" --config small --steps "$STEPS" --batch 32 --seed 0 --workers 1 --ckpt-every 250
+   --val-every 500 --stride 5)
+run() { local name=$1; shift; .venv/bin/python -m diffgrasp_core train "${C[@]}" --out "$OUT/$name" "$@" \
+          >> "$OUT/$name.log" 2>&1; echo "$(date) $name rc=$?" >> "$OUT/chain.log"; }
+( run full; run none --w-inter 0 --w-recon 0; run simple --w-inter 0 --simple-recon ) &
+( run nope --no-part-pe; run nointer --w-inter 0; run norecon --w-recon 0 ) &
+wait
+A=()
+for spec in "full=full loss" "nointer=without L_inter" "norecon=without L_recon" "none=without both" \
+            "simple=without L_inter, simple L_recon" "nope=without PE^p"; do
+  A+=(--ablation "Ablation ($STEPS steps): ${spec#*=}=$OUT/${spec%%=*}")
+done
+.venv/bin/python benchmarks/evaluation_report.py --data "$DATA" --clips 8 --skip "DiffGrasp," --skip retrieval \
+  --skip Teacher "${A[@]}" --json "$JSON" --md "${JSON%.json}.md"
