@@ -20,8 +20,9 @@ paper-faithful sampler skips it):
    smallest rotation, which keeps the elbow's swivel), the wrist takes the target rotation.
    Only the shoulder, elbow, wrist and finger rotations of the locked hand change; the body,
    the other arm and every frame outside the segments and their ramps are left exactly as
-   they were. A target beyond the arm's reach is approached as far as the arm goes (the
-   residual is reported).
+   they were. Where a target is beyond the arm's reach the lock lets go (``apply``).
+4. **Un-sinking.** Frames not fully held where a hand still sinks into the object: the hand is
+   moved out along the SDF's normal by the same arm IK (``unsink``).
 
 Works at any frame rate: the plan (weights and anchors per frame) is made at the model's
 15 Hz and can be carried to the request's frames (``LockPlan.at``), where the lock runs again
@@ -33,10 +34,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.ndimage import minimum_filter1d, uniform_filter1d
 
 from .body import smplx_format as fmt
 from .body.model import BodyModel
 from .data.clips import _slerp
+from .guidance import check_cancel
 from .rotations import axis_angle_to_matrix, matrix_to_quaternion, quaternion_to_matrix
 
 J = fmt.JOINT_INDEX
@@ -113,10 +116,7 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
             deepest = (-d[:, :nh].min(1).values).clamp_min(0).numpy()
             fit = d[:, nh:].abs().clamp_max(0.02).mean(1).numpy()
             score = 2 * deepest + fit
-            G = out.transforms[:, CHAINS[h][3], :3, :3]  # (T, 3, 3) wrist global rotation
-            P = out.joints[:, CHAINS[h][3]]  # (T, 3)
-            rr = (Rt.transpose(1, 2) @ G).numpy()
-            rp = torch.einsum("tji,tj->ti", Rt, P - tt).numpy()
+            rr, rp = _wrist_in_object(out, h, Rt, tt)
             ff = rotmats[:, FINGERS[h]].numpy()
             centres, shifts = [], []
             for a, z in ss:
@@ -137,6 +137,15 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
             rel_pos[:, h] = rp[kk] + np.asarray(shifts)[nearest]
             fingers[:, h] = ff[kk]
     return LockPlan(weight, rel_rot, rel_pos, fingers, segs)
+
+
+def _wrist_in_object(out, h: int, R: torch.Tensor, t: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """Hand h's wrist in the object's frame per frame, from a body output: its global rotation
+    R^T G (T, 3, 3) and position R^T (P - t) (T, 3), float64 arrays."""
+    G = out.transforms[:, CHAINS[h][3], :3, :3]
+    P = out.joints[:, CHAINS[h][3]]
+    return ((R.transpose(1, 2) @ G).double().numpy(),
+            torch.einsum("tji,tj->ti", R, P - t).double().numpy())
 
 
 def depenetrate(pts: torch.Tensor, sdf, allow: float = 0.002, iters: int = 4, max_shift: float = 0.03) -> np.ndarray:
@@ -268,11 +277,8 @@ def apply(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: t
     released = [0, 0]
     if (resid > reach_tol).any():
         keep = np.clip((2 * reach_tol - resid) / reach_tol, 0, 1)  # (T, 2)
-        T = len(keep)
-        pad = np.pad(keep, ((2, 2), (0, 0)), mode="edge")
-        keep = np.min(np.stack([pad[k:k + T] for k in range(5)]), 0)  # widen the release by 2 frames
-        pad = np.pad(keep, ((2, 2), (0, 0)), mode="edge")
-        keep = np.mean(np.stack([pad[k:k + T] for k in range(5)]), 0)  # and fade it in and out
+        keep = minimum_filter1d(keep, 5, axis=0, mode="nearest")  # widen the release by 2 frames
+        keep = uniform_filter1d(keep, 5, axis=0, mode="nearest")  # and fade it in and out
         w2 = w * keep
         released = [int(((w > 0) & (w2 < w - 1e-6))[:, h].sum()) for h in (0, 1)]
         rm, resid = _apply(body, betas, rotmats, transl, obj_rot, obj_transl, w2, lp)
@@ -311,16 +317,14 @@ def unsink(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: 
             continue
         shift = np.zeros((T, 3))
         shift[frames] = depenetrate(local[frames, sl], sdf, allow=allow)
-        pad = np.pad(shift, ((2, 2), (0, 0)))
-        smooth = np.mean(np.stack([pad[k:k + T] for k in range(5)]), 0)
+        smooth = uniform_filter1d(shift, 5, axis=0, mode="constant")
+        # a sunken frame keeps at least its own shift (averaging must not leave it inside)
         smooth[frames] = np.where(np.linalg.norm(smooth[frames], axis=1, keepdims=True)
                                   < np.linalg.norm(shift[frames], axis=1, keepdims=True), shift[frames], smooth[frames])
         move = (np.linalg.norm(smooth, axis=1) > 1e-6) & (held[:, h] < 1 - 1e-9)
         weight[move, h] = 1.0
-        G = out.transforms[:, CHAINS[h][3], :3, :3]
-        P = out.joints[:, CHAINS[h][3]]
-        rel_rot[:, h] = (Rt.transpose(1, 2) @ G).double().numpy()
-        rel_pos[:, h] = torch.einsum("tji,tj->ti", Rt, P - tt).double().numpy() + smooth
+        rel_rot[:, h], rp = _wrist_in_object(out, h, Rt, tt)
+        rel_pos[:, h] = rp + smooth
         fingers[:, h] = rotmats[:, FINGERS[h]].double().numpy()
     if not weight.any():
         return rotmats.clone(), {"unsunk_frames": [0, 0]}
@@ -340,8 +344,6 @@ def lock(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
 def lock_result(scene, res, cancel=None) -> list[LockPlan]:
     """Lock every candidate of a sampling result (``sampling.SampleResult``, 15 Hz) in place;
     returns each candidate's plan (for the request's frames)."""
-    from .guidance import check_cancel
-
     plans = []
     for i in range(res.rotmats.shape[0]):
         check_cancel(cancel)
