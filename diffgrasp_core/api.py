@@ -457,7 +457,7 @@ def generate(req: GraspRequest, progress=None, cancel: threading.Event | None = 
     if cfg.lock and cfg.guidance and baseline is None:
         report(0.9, "grasp lock")
         t1 = time.perf_counter()
-        plans = grasp_lock.lock_result(scene, res, cancel)
+        plans = grasp_lock.lock_result(scene, res, cancel, settle_gap=cfg.lock_settle, support=cfg.lock_support)
         timings["lock"] = time.perf_counter() - t1
     report(0.9, "ranking")
     t1 = time.perf_counter()
@@ -494,11 +494,16 @@ def _to_request_frames(res, i, scene, t15, times, frames, fps, R, t, betas, gend
         Rm_t, rep = grasp_lock.lock(body, torch.as_tensor(betas), torch.as_tensor(Rm), torch.as_tensor(trm),
                                     torch.as_tensor(R), torch.as_tensor(t), scene.sdf, plan.at(t15, times))
         Rm = Rm_t.numpy()
+        # only where the object moves does a loose hand show (the approach to a resting object may
+        # be let go of without harm)
+        moving = grasp_lock.needs_support(np.asarray(R), np.asarray(t))
         for h, name in ((0, "left"), (1, "right")):
-            n = rep["released_frames"][h]
+            n = int((rep["released"][:, h] & moving).sum())
             if n:
-                notes.append(f"the {name} hand cannot reach where the object goes in {n} of its {rep['locked_frames'][h]} "
-                             "holding frames and follows it loosely there: a start closer to the object's path may help")
+                held = int(((rep["weight_locked"][:, h] > 0) & moving).sum())
+                notes.append(f"the {name} hand cannot reach where the object goes in {n} of the {held} frames it holds "
+                             "the moving object, and follows it loosely there: a start closer to the object's path "
+                             "may help")
     poses = matrix_to_axis_angle(torch.as_tensor(Rm)).numpy().reshape(len(times), -1)
     # contact per frame from the 15 Hz result (hand within 1 cm of the surface), nearest frame
     ids = {h: body.vertex_set(n) for h, n in ((0, "left_hand"), (1, "right_hand"))}

@@ -67,6 +67,54 @@ def segments(near: np.ndarray, gap: int = 2, min_len: int = 3) -> list[tuple[int
     return [(a, b) for a, b in out if b - a + 1 >= min_len]
 
 
+def needs_support(obj_rot: np.ndarray, obj_transl: np.ndarray) -> np.ndarray:
+    """(T,) frames where the object moves (to or from the next frame): a hand must hold it there.
+    (The support metric also counts frames lifted above the lowest position; a still object may
+    rest on a higher surface, so those are not forced here.)"""
+    T = len(obj_transl)
+    moving = np.zeros(T, bool)
+    if T > 1:
+        step = np.linalg.norm(np.diff(obj_transl, axis=0), axis=1) > 1e-4
+        rel = np.einsum("tij,tkj->tik", obj_rot[1:], obj_rot[:-1])
+        moving[1:] = step | (np.abs(np.einsum("tii->t", rel) - 3) > 1e-5)
+        moving[:-1] |= moving[1:]
+    return moving
+
+
+def extend_to_support(near: np.ndarray, need: np.ndarray, max_frames: int = 15) -> np.ndarray:
+    """near (T, 2) bool (a hand on the object) -> the same with each run of frames where the object
+    needs support and no hand is on it given to the hand(s) holding it just before or just after
+    the run (the model let go too early or took it too late; an object does not move by
+    itself): a run between two holds of one hand joins them; between a hold of each hand
+    (a hand-over), each takes its half; at most ``max_frames`` from each end."""
+    out = near.copy()
+    free = need & ~near.any(1)
+    T = len(free)
+    t = 0
+    while t < T:
+        if not free[t]:
+            t += 1
+            continue
+        a = t
+        while t < T and free[t]:
+            t += 1
+        b = t - 1  # the run a..b
+        before = [h for h in (0, 1) if a > 0 and near[a - 1, h]]
+        after = [h for h in (0, 1) if b + 1 < T and near[b + 1, h]]
+        for h in set(before) | set(after):
+            lo, hi = a, b
+            if h in before and h not in after:
+                hi = min(b, a + max_frames - 1) if not after else min(b, (a + b) // 2, a + max_frames - 1)
+            elif h in after and h not in before:
+                lo = max(a, b - max_frames + 1) if not before else max(a, (a + b) // 2 + 1, b - max_frames + 1)
+            elif b - a + 1 > 2 * max_frames:  # both ends held by h but a long run: from each end
+                out[a:a + max_frames, h] = True
+                out[b - max_frames + 1:b + 1, h] = True
+                continue
+            out[lo:hi + 1, h] = True
+    return out
+
+
 @dataclass
 class LockPlan:
     """Per frame and hand: the lock weight (0 = the motion's own hand, 1 = the anchor) and the
@@ -88,10 +136,13 @@ class LockPlan:
 
 def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
          obj_transl: torch.Tensor, sdf, contact_ids: dict, on_m: float = 0.01, gap: int = 2, min_len: int = 3,
-         ramp: int = 4, depen: bool = True) -> LockPlan:
+         ramp: int = 4, depen: bool = True, settle_gap: float | None = 0.001, support: int = 15) -> LockPlan:
     """The lock plan of one motion: rotmats (T, 55, 3, 3), transl (T, 3), the object's poses
     (T, 3, 3), (T, 3) and SDF grid (object frame); ``contact_ids`` {hand: vertex ids v_s}.
-    ``depen``: an anchor hand that still sinks into the object is moved out (``depenetrate``)."""
+    ``depen``: an anchor hand that still sinks into the object is moved out (``depenetrate``);
+    ``settle_gap``: one that hovers (nearest vertex farther than that) is moved onto the surface
+    (``settle``; None: left hovering); ``support``: frames (at most, from each end) a hold is
+    extended over where the object moves with no hand on it (``extend_to_support``; 0: not)."""
     T = rotmats.shape[0]
     b = betas.reshape(1, -1).float()
     hand_sets = {0: body.vertex_set("left_hand"), 1: body.vertex_set("right_hand")}
@@ -103,27 +154,57 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
     Rt = obj_rot.float()
     tt = obj_transl.float()
     with torch.no_grad():
+        outs, locals_, ds, near = {}, {}, {}, np.zeros((T, 2), bool)
         for h in (0, 1):
             ids = torch.cat([hand_sets[h], contact_ids[h]])
-            out = body(rotmats.float(), b, transl.float(), vertices=ids)
-            local = torch.einsum("tji,tkj->tki", Rt, out.vertices - tt[:, None])
-            d = sdf.query(local)  # (T, n)
+            outs[h] = body(rotmats.float(), b, transl.float(), vertices=ids)
+            locals_[h] = torch.einsum("tji,tkj->tki", Rt, outs[h].vertices - tt[:, None])
+            ds[h] = sdf.query(locals_[h])  # (T, n)
+            near[:, h] = ds[h][:, :len(hand_sets[h])].min(1).values.numpy() < on_m
+        held = near
+        if support > 0:
+            held = extend_to_support(near, needs_support(Rt.double().numpy(), tt.double().numpy()), support)
+        rest = body.rest_joints(b)[0]
+        for h in (0, 1):
+            out, local, d = outs[h], locals_[h], ds[h]
             nh = len(hand_sets[h])
-            dmin = d[:, :nh].min(1).values.numpy()
-            ss = segments(dmin < on_m, gap, min_len)
-            if not ss:
-                continue
             deepest = (-d[:, :nh].min(1).values).clamp_min(0).numpy()
             fit = d[:, nh:].abs().clamp_max(0.02).mean(1).numpy()
             score = 2 * deepest + fit
             rr, rp = _wrist_in_object(out, h, Rt, tt)
             ff = rotmats[:, FINGERS[h]].numpy()
-            centres, shifts = [], []
-            for a, z in ss:
-                k = a + int(np.argmin(score[a:z + 1]))
-                segs[h].append((a, z, k))
-                centres.append(k)
-                shifts.append(depenetrate(local[k, :nh], sdf) if depen else np.zeros(3))
+
+            def anchors(mask):  # segments of the mask that hold the hand on the object somewhere, their anchors
+                found = []
+                for a, z in segments(mask, gap, min_len):
+                    if not near[a:z + 1, h].any():
+                        continue
+                    k = a + int(np.argmin(np.where(near[a:z + 1, h], score[a:z + 1], np.inf)))
+                    sh = depenetrate(local[k, :nh], sdf) if depen else np.zeros(3)
+                    if settle_gap is not None:
+                        sh = sh + settle(local[k, :nh] + torch.as_tensor(sh, dtype=torch.float32), sdf,
+                                         gap=settle_gap, max_shift=on_m)
+                    found.append((a, z, k, sh))
+                return found
+
+            mask = held[:, h].copy()
+            found = anchors(mask)
+            if support > 0 and (mask & ~near[:, h]).any():
+                # extended frames the arm cannot reach with the anchor's wrist are not held after all
+                sh_j, el_j, wr_j = CHAINS[h][1:]
+                arm = float((rest[el_j] - rest[sh_j]).norm() + (rest[wr_j] - rest[el_j]).norm())
+                shoulder = out.joints[:, sh_j].double().numpy()
+                for a, z, k, sh in found:
+                    target = np.einsum("tij,j->ti", Rt[a:z + 1].double().numpy(), rp[k] + sh) + tt[a:z + 1].double().numpy()
+                    far = np.linalg.norm(target - shoulder[a:z + 1], axis=1) > arm - 0.005
+                    mask[a:z + 1] &= ~(far & ~near[a:z + 1, h])
+                found = anchors(mask)
+            ss = [(a, z) for a, z, _, _ in found]
+            if not ss:
+                continue
+            centres = [k for _, _, k, _ in found]
+            shifts = [sh for _, _, _, sh in found]
+            segs[h] = [(a, z, k) for a, z, k, _ in found]
             # every frame takes the anchor of its nearest segment; weights 1 inside, ramps outside
             frames = np.arange(T)
             dist = np.full((T, len(ss)), np.inf)
@@ -175,6 +256,49 @@ def depenetrate(pts: torch.Tensor, sdf, allow: float = 0.002, iters: int = 4, ma
         p = p + (new - shift)[:, None]
         shift = new
         active = go & (shift.norm(dim=-1) < max_shift - 1e-9)
+    out = shift.numpy().astype(np.float64)
+    return out[0] if single else out
+
+
+def settle(pts: torch.Tensor, sdf, gap: float = 0.001, allow: float = 0.002, iters: int = 4,
+           max_shift: float = 0.01, band: float = 0.005) -> np.ndarray:
+    """The translation (3,) that brings a hovering hand (its object-frame vertices (N, 3)) onto
+    the surface: while its nearest vertex is farther than ``gap``, a step toward the object along
+    the inward normal at the vertices within ``band`` of the nearest one, by the remaining gap; a
+    step that would sink any vertex deeper than ``allow`` is halved (twice) or not taken; at most
+    ``max_shift`` in all. A hand already touching (or inside) is left as it is. Batched like
+    ``depenetrate``: (F, N, 3) -> (F, 3)."""
+    single = pts.dim() == 2
+    p = pts.detach().float().reshape(-1, *pts.shape[-2:]).clone()
+    shift = torch.zeros(p.shape[0], 3)
+    active = torch.ones(p.shape[0], dtype=torch.bool)
+    for _ in range(iters):
+        with torch.enable_grad():
+            q = p.clone().requires_grad_(True)
+            d = sdf.query(q)  # (F, N)
+            dmin = d.detach().min(1).values
+            active = active & (dmin > gap)
+            if not bool(active.any()):
+                break
+            near = (d.detach() < (dmin + band)[:, None]) & active[:, None]
+            (g,) = torch.autograd.grad((d * near.float()).sum(), q)
+        n = -g.sum(1)  # inward: toward the surface at the nearest vertices
+        nn_ = n.norm(dim=-1, keepdim=True)
+        active = active & (nn_[:, 0] > 1e-9)
+        step = n / nn_.clamp_min(1e-12) * (dmin - gap).clamp_min(0)[:, None]
+        step = torch.where(active[:, None], step, torch.zeros_like(step))
+        room = (max_shift - shift.norm(dim=-1, keepdim=True)).clamp_min(0)
+        step = step * torch.clamp(room / step.norm(dim=-1, keepdim=True).clamp_min(1e-12), max=1.0)
+        taken = torch.zeros_like(step)
+        for _half in range(3):  # the full step, half, quarter: the first that sinks no vertex too deep
+            with torch.no_grad():
+                deep = sdf.query(p + step[:, None]).min(1).values
+            ok = (deep >= -allow) & (taken.norm(dim=-1) == 0)
+            taken = torch.where(ok[:, None], step, taken)
+            step = step * 0.5
+        p = p + taken[:, None]
+        shift = shift + taken
+        active = active & (taken.norm(dim=-1) > 1e-6) & (shift.norm(dim=-1) < max_shift - 1e-9)
     out = shift.numpy().astype(np.float64)
     return out[0] if single else out
 
@@ -275,17 +399,19 @@ def apply(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: t
     w = np.asarray(lp.weight, dtype=np.float64)
     rm, resid = _apply(body, betas, rotmats, transl, obj_rot, obj_transl, w, lp)
     released = [0, 0]
+    released_mask = np.zeros(w.shape, bool)
     if (resid > reach_tol).any():
         keep = np.clip((2 * reach_tol - resid) / reach_tol, 0, 1)  # (T, 2)
         keep = minimum_filter1d(keep, 5, axis=0, mode="nearest")  # widen the release by 2 frames
         keep = uniform_filter1d(keep, 5, axis=0, mode="nearest")  # and fade it in and out
         w2 = w * keep
-        released = [int(((w > 0) & (w2 < w - 1e-6))[:, h].sum()) for h in (0, 1)]
+        released_mask = (w > 0) & (w2 < w - 1e-6)
+        released = [int(released_mask[:, h].sum()) for h in (0, 1)]
         rm, resid = _apply(body, betas, rotmats, transl, obj_rot, obj_transl, w2, lp)
         w = w2
     full = w >= 1 - 1e-9
     report = {"weight": w, "locked_frames": [int((w[:, h] > 0).sum()) for h in (0, 1)],
-              "released_frames": released,
+              "released_frames": released, "released": released_mask,
               "residual_m": [float(resid[full[:, h], h].max()) if full[:, h].any() else 0.0 for h in (0, 1)]}
     return rm.to(rotmats.dtype), report
 
@@ -337,18 +463,19 @@ def lock(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
          obj_transl: torch.Tensor, sdf, lp: LockPlan) -> tuple[torch.Tensor, dict]:
     """``apply`` the plan, then ``unsink`` the frames it does not hold."""
     rm, rep = apply(body, betas, rotmats, transl, obj_rot, obj_transl, lp)
-    rm, rep2 = unsink(body, betas, rm, transl, obj_rot, obj_transl, sdf, rep.pop("weight"))
-    return rm, {**rep, **rep2}
+    w = rep.pop("weight")
+    rm, rep2 = unsink(body, betas, rm, transl, obj_rot, obj_transl, sdf, w)
+    return rm, {**rep, **rep2, "weight_locked": w}
 
 
-def lock_result(scene, res, cancel=None) -> list[LockPlan]:
+def lock_result(scene, res, cancel=None, settle_gap: float | None = 0.001, support: int = 15) -> list[LockPlan]:
     """Lock every candidate of a sampling result (``sampling.SampleResult``, 15 Hz) in place;
     returns each candidate's plan (for the request's frames)."""
     plans = []
     for i in range(res.rotmats.shape[0]):
         check_cancel(cancel)
         lp = plan(scene.body, scene.betas, res.rotmats[i], res.transl[i], scene.obj_rot, scene.obj_transl, scene.sdf,
-                  scene.hand_ids)
+                  scene.hand_ids, settle_gap=settle_gap, support=support)
         res.rotmats[i], _ = lock(scene.body, scene.betas, res.rotmats[i], res.transl[i], scene.obj_rot,
                                  scene.obj_transl, scene.sdf, lp)
         plans.append(lp)

@@ -51,6 +51,8 @@ class SamplerConfig:
     overlap: int = 10  # frames shared with the previous window in long clips
     blend_frames: int = 0  # of those, the last ones are sampled freely and cross-faded (0: all imposed)
     lock: bool = False  # after sampling, held hands move rigidly with the object (grasp_lock.py; our addition)
+    lock_settle: float | None = 0.001  # a held hand hovering farther than this (m) is moved onto the surface (None: not)
+    lock_support: int = 15  # frames (15 Hz) a hold may be extended where the object moves with no hand on it (0: not)
     guide: GuidanceConfig = GuidanceConfig()
 
     def replace(self, **kw) -> "SamplerConfig":
@@ -72,7 +74,7 @@ PAPER = SamplerConfig(name="paper", steps=1000, eta=1.0, guide_at=50, blend=True
 # sampled freely and cross-faded; then the grasp lock (held hands follow the object rigidly).
 FAST = SamplerConfig(name="fast", steps=50, eta=1.0, guide_at=50, blend=True, bf16=None, reguide_last=False,
                      blend_frames=5, lock=True,
-                     guide=GuidanceConfig(gs_iters=30, gs_lr=3e-3, ho_iters=30, ho_lr=3e-3, feet_iters=30, feet_lr=3e-3,
+                     guide=GuidanceConfig(gs_iters=15, gs_lr=3e-3, ho_iters=15, ho_lr=3e-3, feet_iters=15, feet_lr=3e-3,
                                           lambda_ho=1.0, smooth_weight=30.0, combined=True, gs_anchor="mean",
                                           ho_arm=True, gs_fingers=10.0))
 SAMPLERS = {"fast": FAST, "paper": PAPER}

@@ -76,7 +76,9 @@ def _object_frame(body, rm, tr, R, t, ids):
 
 def test_lock_makes_the_hand_follow_the_object_and_changes_nothing_else(scene):
     body, rm, tr, R, t, sdf, ids = scene
-    lp = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t, sdf, ids)
+    # (support=0: the fixture's object jumps 40 cm between frames 5 and 6, which would read as
+    # a moving object to hold at frame 5)
+    lp = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t, sdf, ids, support=0)
     assert lp.segments[0] == []
     (a, z, k), = lp.segments[1]
     assert a == 6 and z == 23 and a <= k <= z
@@ -155,3 +157,71 @@ def test_unsink_moves_a_sunken_hand_out(scene):
     assert rep["unsunk_frames"][1] >= 18 and rep["unsunk_frames"][0] == 0
     assert float(deepest(out, t_in)[6:].min()) > -0.004
     assert torch.equal(out[:4], rm[:4])
+
+
+def test_settle_brings_a_hovering_hand_onto_the_surface():
+    import trimesh
+
+    m = trimesh.creation.box((0.1, 0.1, 0.1))
+    sdf = object_from_arrays(m.vertices, m.faces).sdf_grid(48)
+    rng = np.random.default_rng(2)
+    pts = torch.as_tensor(rng.uniform(-0.02, 0.02, (200, 3)), dtype=torch.float32)
+    pts[:, 0] = pts[:, 0].abs() + 0.056  # a blob over the +x face, its nearest point 6 mm away
+    assert float(sdf.query(pts).min()) > 0.005
+    shift = grasp_lock.settle(pts, sdf, gap=0.001, allow=0.002)
+    assert -0.0065 < shift[0] < -0.003 and abs(shift[1]) < 0.002 and abs(shift[2]) < 0.002
+    d = float(sdf.query(pts + torch.as_tensor(shift, dtype=torch.float32)).min())
+    assert -0.002 <= d < 0.002  # touching, not sunk
+    # touching already, or too far to be a hold (more than max_shift): left where it is
+    assert np.allclose(grasp_lock.settle(pts + torch.tensor([-0.0055, 0, 0]), sdf), 0, atol=1e-4)
+    far = grasp_lock.settle(pts + torch.tensor([0.05, 0, 0]), sdf, max_shift=0.01)
+    assert np.linalg.norm(far) <= 0.01 + 1e-6
+
+
+def test_extend_to_support_gives_an_unheld_moving_object_to_the_hand_next_to_it():
+    T = 40
+    near = np.zeros((T, 2), bool)
+    need = np.zeros(T, bool)
+    near[5:11, 1] = True  # the right hand lets go at frame 10 ...
+    need[5:16] = True  # ... but the object moves on until 15
+    out = grasp_lock.extend_to_support(near, need, max_frames=15)
+    assert out[5:16, 1].all() and not out[16:, 1].any() and not out[:, 0].any()
+    assert grasp_lock.extend_to_support(near, need, max_frames=3)[5:14, 1].all()
+    assert not grasp_lock.extend_to_support(near, need, max_frames=3)[14, 1]
+    # a hand-over with a gap: each hand takes its half
+    near = np.zeros((T, 2), bool)
+    near[0:6, 0] = True
+    near[12:20, 1] = True
+    need = np.zeros(T, bool)
+    need[0:20] = True
+    out = grasp_lock.extend_to_support(near, need)
+    assert out[0:9, 0].all() and not out[9:, 0].any()
+    assert out[9:20, 1].all() and not out[:9, 1].any()
+    # a gap inside one hand's hold is joined; a still object is never forced
+    near = np.zeros((T, 2), bool)
+    near[0:6, 1] = near[9:14, 1] = True
+    need = np.zeros(T, bool)
+    need[0:14] = True
+    assert grasp_lock.extend_to_support(near, need)[0:14, 1].all()
+    need[:] = False
+    assert np.array_equal(grasp_lock.extend_to_support(near, need), near)
+
+
+def test_plan_holds_on_while_the_object_still_moves(scene):
+    body, rm, tr, R, t, sdf, ids = scene
+    hand = body.vertex_set("right_hand")
+    with torch.no_grad():
+        centre = body(rm[:1], torch.zeros(1, 10), tr[:1], vertices=hand).vertices[0].mean(0)
+    t2 = t.clone()
+    away = (t2[18] - centre) / (t2[18] - centre).norm()
+    t2[18:] += 0.02 * away  # the moving box drifts 2 cm beyond the hand: the hand "let go" early
+    lp0 = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t2, sdf, ids, support=0)
+    assert [(a, z) for a, z, _ in lp0.segments[1]] == [(6, 17)]
+    lp = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t2, sdf, ids)
+    (a, z, k), = lp.segments[1]
+    assert a <= 6 and z == 23 and 6 <= k <= 17  # the anchor is a frame where the hand was on it
+    out, rep = grasp_lock.apply(body, torch.zeros(10), rm, tr, R, t2, lp)
+    with torch.no_grad():
+        v = body(out, torch.zeros(1, 10), tr, vertices=hand).vertices
+    d = sdf.query(torch.einsum("tji,tkj->tki", R, v - t2[:, None])).min(1).values
+    assert float(d[18:].max()) < 0.004  # held to the end
