@@ -476,6 +476,10 @@ def generate(req: GraspRequest, progress=None, cancel: threading.Event | None = 
     best = motions[0]
     best.metrics = motion_metrics(body, best, g, sdf, every=max(1, int(round(req.fps / FPS))))
     timings["metrics"] = time.perf_counter() - t1
+    sup = best.metrics.get("support_ratio", 1.0)
+    if sup < 0.9:
+        best.warnings.append(f"no hand holds the object in {100 * (1 - sup):.0f}% of the frames where it moves or is "
+                             "lifted: try another seed, or more candidates (samples; the best-ranked is returned)")
     timings["total"] = time.perf_counter() - t_start
     best.timings = timings
     best.alternatives = motions[1:]

@@ -29,7 +29,7 @@ from .hand import RELAXED, FINGERS, HandGeometry, joint_axes, synthesize_grasp
 from .ik import IKTargets, initial_stance, solve_ik
 from .objects import HELD_OUT, HOLLOW, catalogue, catalogue_mesh, grasp_mesh
 
-GENERATOR_VERSION = 2  # 2: the same-hand "regrasp" program
+GENERATOR_VERSION = 3  # 2: the same-hand "regrasp" program; 3: hand-over grasps also from the sides, two-hand IK pass only for two-hand clips
 FPS = 15.0
 N_SUBJECTS = 10
 TEST_SUBJECTS = ("s9", "s10")
@@ -275,11 +275,17 @@ def _second_grasp(body, betas, second, prim, first, H, ref, sdf, extent, grasp_c
         sh = ref["shoulder"][second]
         a_obj = H[:3, :3].T @ np.array([H[0, 3] - sh[0], H[1, 3] - sh[1], 0.0])
     a_obj /= np.linalg.norm(a_obj)
+    # the side opposite the first palm is where its fingers wrap: if that fails, the two sides
+    # at right angles to it, the one facing the receiving shoulder first
+    sh = ref["shoulder"][second]
+    a_sh = H[:3, :3].T @ np.array([H[0, 3] - sh[0], H[1, 3] - sh[1], 0.0])
+    sides = sorted((_rot([0, 0, 1], s) @ a_obj for s in (np.pi / 2, -np.pi / 2)), key=lambda a: -float(a @ a_sh))
     kind = "top" if (grasp_class == "flat" or extent[2] < 0.045) else ("pinch" if grasp_class == "pinch" else "power")
-    for kk in (kind, "top"):
-        g = synthesize_grasp(hand_b, sdf, extent, kk, a_obj, rng, tries=4, obstacle=obstacle, height=(0.6, 0.85))
-        if g is not None:
-            return g
+    for a in [a_obj] + sides:
+        for kk in (kind, "top"):
+            g = synthesize_grasp(hand_b, sdf, extent, kk, a, rng, tries=4, obstacle=obstacle, height=(0.6, 0.85))
+            if g is not None:
+                return g
     return None
 
 
@@ -336,6 +342,7 @@ def _refine_two_handed(body, betas, tg, res, segment, ctxs):
     with torch.no_grad():
         out = body(rm, betas, res.transl)
     wpos, wrot = tg.wrist_pos.clone(), tg.wrist_rot.clone()
+    refined = torch.zeros(len(betas), dtype=torch.bool)  # frames of the clips this pass is for
     start = 0
     for c in ctxs:
         sl = slice(start, start + c["T"])
@@ -345,6 +352,7 @@ def _refine_two_handed(body, betas, tg, res, segment, ctxs):
         both = c["held_h"]["left"] & c["held_h"]["right"]
         if not both.any():  # a switch through the table: never two hands at once
             continue
+        refined[sl] = True
         P = _object_from_wrists(out, sl, c)
         second = [h for h in c["grasps"] if h != c["first"]][0]
         si, fi = (0, 1) if second == "left" else (1, 0)
@@ -357,7 +365,11 @@ def _refine_two_handed(body, betas, tg, res, segment, ctxs):
         wpos[idx, fi] = out.joints[idx, fj]
         wrot[idx, fi] = out.transforms[idx, fj, :3, :3]
     tg2 = IKTargets(wpos, wrot, tg.wrist_w * 3, tg.look, tg.hands)
-    return solve_ik(body, betas, tg2, iters=60, lr=0.005, segment=segment, init=res, rot_weight=60.0)
+    res2 = solve_ik(body, betas, tg2, iters=60, lr=0.005, segment=segment, init=res, rot_weight=60.0)
+    # the other clips of the batch keep the first pass (a clip must not depend on its batch)
+    pick = lambda a, b: torch.where(refined.reshape(-1, *[1] * (a.dim() - 1)), b, a)  # noqa: E731
+    return type(res)(pick(res.poses, res2.poses), pick(res.transl, res2.transl), pick(res.wrist_err, res2.wrist_err),
+                     pick(res.wrist_rot_err, res2.wrist_rot_err))
 
 
 def hand_targets(times: np.ndarray, P: np.ndarray, grasps: dict, timing: dict, held_h: dict, wrist0: torch.Tensor,
