@@ -29,6 +29,13 @@ class SDFGrid:
     lo: torch.Tensor
     hi: torch.Tensor
 
+    @property
+    def cell_diagonal(self) -> float:
+        """The diagonal of one grid cell (m): where the grid reads farther than this from 0, its
+        sign is the true sign (the true SDF is 1-Lipschitz and the grid interpolates its samples)."""
+        n = self.values.shape[0] - 1
+        return float(((self.hi - self.lo) / n).norm())
+
     def query(self, points: torch.Tensor) -> torch.Tensor:
         """(..., 3) object-frame points -> (...,) trilinear signed distance, differentiable.
         Outside the box: the border value plus the distance to the box, so far points read far."""
@@ -76,18 +83,27 @@ class ObjectGeometry:
             self._tree = cKDTree(self.surface_points, leafsize=64)
         return self._tree
 
-    def exact_sdf(self, points: np.ndarray) -> np.ndarray:
+    def exact_sdf(self, points: np.ndarray, sign: np.ndarray | None = None) -> np.ndarray:
         """(N, 3) object-frame points -> (N,) exact signed distance (negative inside): the
         distance to the nearest triangle, the sign from the generalised winding number, which is
-        right for open and non-manifold meshes too (inside = winding number > 0.5)."""
+        right for open and non-manifold meshes too (inside = winding number > 0.5). ``sign``
+        (N,) of -1 / +1 where the sign is already known for certain (0: unknown) skips the
+        winding number there (its cost is most of this function's)."""
         import igl
 
         P = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         if len(P) == 0:
             return np.zeros(0)
         d, *_ = igl.signed_distance(P, self.vertices, self.faces, sign_type=igl.SIGNED_DISTANCE_TYPE_UNSIGNED)
-        w = igl.fast_winding_number(self.vertices, self.faces, P)
-        return np.where(w > 0.5, -np.abs(d), np.abs(d))
+        d = np.abs(d)
+        if sign is None:
+            sign = np.zeros(len(P))
+        sign = np.asarray(sign, dtype=np.float64).reshape(-1).copy()
+        unknown = sign == 0
+        if unknown.any():
+            w = igl.fast_winding_number(self.vertices, self.faces, np.ascontiguousarray(P[unknown]))
+            sign[unknown] = np.where(w > 0.5, -1.0, 1.0)
+        return sign * d
 
     def sdf_grid(self, resolution: int = 64, padding: float = 0.05) -> SDFGrid:
         """The SDF on a grid over the bounding box grown by ``padding`` (cached per object)."""

@@ -56,7 +56,10 @@ class MotionGeometry:
         d = self.grid.query(torch.as_tensor(local, dtype=torch.float32)).numpy().astype(np.float64)
         near = d < 0.03
         if near.any():
-            d[near] = self.obj.exact_sdf(local[near])
+            sure = 1.5 * self.grid.cell_diagonal  # beyond this the grid's sign is the true one
+            dn = d[near]
+            sign = np.where(dn > sure, 1.0, np.where(dn < -sure, -1.0, 0.0))
+            d[near] = self.obj.exact_sdf(local[near], sign=sign)
         return d
 
     def to_object(self, pts: np.ndarray) -> np.ndarray:

@@ -99,3 +99,26 @@ def test_load_object_and_errors(tmp_path):
     with pytest.raises(GeometryError, match="metres"):
         object_from_arrays(big.vertices, big.faces)
     assert load_object(tmp_path / "can.obj", scale=0.5).extent == pytest.approx(0.06, abs=1e-4)
+
+
+def test_metrics_sdf_takes_the_sign_from_the_grid_only_where_it_is_certain():
+    """MotionGeometry.sdf skips the winding number where the grid is farther from 0 than a cell
+    diagonal: the result equals the exact SDF everywhere near the object."""
+    import trimesh
+
+    from diffgrasp_core.geometry import object_from_arrays
+    from diffgrasp_core.metrics import MotionGeometry
+
+    m = trimesh.creation.cylinder(radius=0.04, height=0.11, sections=24)
+    g = object_from_arrays(m.vertices, m.faces)
+    grid = g.sdf_grid(32)
+    pts = np.random.default_rng(3).uniform(-0.08, 0.08, (4000, 3))
+    mg = MotionGeometry(np.zeros((1, 55, 3)), np.zeros((1, 10, 3)), (np.arange(2), np.arange(2, 4)), g,
+                        np.eye(3)[None], np.zeros((1, 3)), grid=grid)
+    fast = mg.sdf(pts)
+    exact = g.exact_sdf(pts)
+    near = exact < 0.025
+    assert near.sum() > 1000 and (exact[near] < 0).sum() > 100
+    assert np.allclose(fast[near], exact[near], atol=1e-9)
+    # a wrong hint would show: the hint is taken as given
+    assert np.allclose(g.exact_sdf(pts[:5], sign=-np.ones(5)), -np.abs(exact[:5]))
