@@ -16,7 +16,12 @@ def test_builder_small_run_matches_the_committed_body(tmp_path):
     data = read_model_file(out)
     ref = read_model_file(FREE_BODY)
     assert data.v_template.shape == ref.v_template.shape
-    assert np.array_equal(data.faces, ref.faces)  # same topology and vertex order
+    # same vertex order and topology; anny splits a few quads along the other diagonal on some
+    # CPUs (its triangulation reads float geometry: 12 of 27,420 triangles on an AMD EPYC), so
+    # those may differ, covering the same vertices
+    same = np.all(np.asarray(data.faces) == np.asarray(ref.faces), 1)
+    assert same.mean() > 0.999
+    assert set(np.asarray(data.faces)[~same].ravel()) == set(np.asarray(ref.faces)[~same].ravel())
     assert np.abs(data.v_template - ref.v_template).max() < 0.03  # another sample of the same population
     assert np.abs(data.J_regressor @ data.v_template - ref.J_regressor @ ref.v_template).max() < 0.03
     assert data.info["n_samples"] == 48 and data.info["pca_explained_10"] > 0.99
