@@ -495,8 +495,9 @@ def _to_request_frames(res, i, scene, t15, times, frames, fps, R, t, betas, gend
     Rm, trm = interpolate_poses(rm, tr, t15, times)
     notes = []
     if plan is not None:
+        lp_req = plan.at(t15, times)
         Rm_t, rep = grasp_lock.lock(body, torch.as_tensor(betas), torch.as_tensor(Rm), torch.as_tensor(trm),
-                                    torch.as_tensor(R), torch.as_tensor(t), scene.sdf, plan.at(t15, times))
+                                    torch.as_tensor(R), torch.as_tensor(t), scene.sdf, lp_req)
         Rm = Rm_t.numpy()
         # only where the object moves does a loose hand show (the approach to a resting object may
         # be let go of without harm)
@@ -504,7 +505,7 @@ def _to_request_frames(res, i, scene, t15, times, frames, fps, R, t, betas, gend
         for h, name in ((0, "left"), (1, "right")):
             n = int((rep["released"][:, h] & moving).sum())
             if n:
-                held = int(((rep["weight_locked"][:, h] > 0) & moving).sum())
+                held = int(((lp_req.weight[:, h] > 0) & moving).sum())  # as planned, before letting go
                 notes.append(f"the {name} hand cannot reach where the object goes in {n} of the {held} frames it holds "
                              "the moving object, and follows it loosely there: a start closer to the object's path "
                              "may help")

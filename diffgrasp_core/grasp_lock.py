@@ -463,9 +463,8 @@ def lock(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
          obj_transl: torch.Tensor, sdf, lp: LockPlan) -> tuple[torch.Tensor, dict]:
     """``apply`` the plan, then ``unsink`` the frames it does not hold."""
     rm, rep = apply(body, betas, rotmats, transl, obj_rot, obj_transl, lp)
-    w = rep.pop("weight")
-    rm, rep2 = unsink(body, betas, rm, transl, obj_rot, obj_transl, sdf, w)
-    return rm, {**rep, **rep2, "weight_locked": w}
+    rm, rep2 = unsink(body, betas, rm, transl, obj_rot, obj_transl, sdf, rep.pop("weight"))
+    return rm, {**rep, **rep2}
 
 
 def lock_result(scene, res, cancel=None, settle_gap: float | None = 0.001, support: int = 15) -> list[LockPlan]:
