@@ -28,6 +28,7 @@ from .checkpoint import CheckpointError, LoadedModel, load_model
 from .geometry import GeometryError, ObjectGeometry, SDFGrid, cached_sdf, load_object, object_from_arrays
 from .data.clips import _slerp
 from .guidance import check_cancel
+from .metrics import moving_frames
 from .representation import CanonicalFrame, GENDER_INDEX
 from .rotations import (matrix_to_axis_angle, matrix_to_quaternion, quaternion_to_matrix)
 from . import grasp_lock
@@ -501,7 +502,7 @@ def _to_request_frames(res, i, scene, t15, times, frames, fps, R, t, betas, gend
         Rm = Rm_t.numpy()
         # only where the object moves does a loose hand show (the approach to a resting object may
         # be let go of without harm)
-        moving = grasp_lock.needs_support(np.asarray(R), np.asarray(t))
+        moving = moving_frames(np.asarray(R), np.asarray(t))
         for h, name in ((0, "left"), (1, "right")):
             n = int((rep["released"][:, h] & moving).sum())
             if n:

@@ -40,6 +40,7 @@ from .body import smplx_format as fmt
 from .body.model import BodyModel
 from .data.clips import _slerp
 from .guidance import check_cancel
+from .metrics import moving_frames
 from .rotations import axis_angle_to_matrix, matrix_to_quaternion, quaternion_to_matrix
 
 J = fmt.JOINT_INDEX
@@ -65,20 +66,6 @@ def segments(near: np.ndarray, gap: int = 2, min_len: int = 3) -> list[tuple[int
             a = b = k
     out.append((a, b))
     return [(a, b) for a, b in out if b - a + 1 >= min_len]
-
-
-def needs_support(obj_rot: np.ndarray, obj_transl: np.ndarray) -> np.ndarray:
-    """(T,) frames where the object moves (to or from the next frame): a hand must hold it there.
-    (The support metric also counts frames lifted above the lowest position; a still object may
-    rest on a higher surface, so those are not forced here.)"""
-    T = len(obj_transl)
-    moving = np.zeros(T, bool)
-    if T > 1:
-        step = np.linalg.norm(np.diff(obj_transl, axis=0), axis=1) > 1e-4
-        rel = np.einsum("tij,tkj->tik", obj_rot[1:], obj_rot[:-1])
-        moving[1:] = step | (np.abs(np.einsum("tii->t", rel) - 3) > 1e-5)
-        moving[:-1] |= moving[1:]
-    return moving
 
 
 def extend_to_support(near: np.ndarray, need: np.ndarray, max_frames: int = 15) -> np.ndarray:
@@ -162,8 +149,8 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
             ds[h] = sdf.query(locals_[h])  # (T, n)
             near[:, h] = ds[h][:, :len(hand_sets[h])].min(1).values.numpy() < on_m
         held = near
-        if support > 0:
-            held = extend_to_support(near, needs_support(Rt.double().numpy(), tt.double().numpy()), support)
+        if support > 0:  # only a moving object needs a hand (a still one may rest on a higher surface)
+            held = extend_to_support(near, moving_frames(Rt.double().numpy(), tt.double().numpy()), support)
         rest = body.rest_joints(b)[0]
         for h in (0, 1):
             out, local, d = outs[h], locals_[h], ds[h]
@@ -174,17 +161,21 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
             rr, rp = _wrist_in_object(out, h, Rt, tt)
             ff = rotmats[:, FINGERS[h]].numpy()
 
+            shift_at = {}  # anchor frame -> its shift (the reach check below re-segments)
+
             def anchors(mask):  # segments of the mask that hold the hand on the object somewhere, their anchors
                 found = []
                 for a, z in segments(mask, gap, min_len):
                     if not near[a:z + 1, h].any():
                         continue
                     k = a + int(np.argmin(np.where(near[a:z + 1, h], score[a:z + 1], np.inf)))
-                    sh = depenetrate(local[k, :nh], sdf) if depen else np.zeros(3)
-                    if settle_gap is not None:
-                        sh = sh + settle(local[k, :nh] + torch.as_tensor(sh, dtype=torch.float32), sdf,
-                                         gap=settle_gap, max_shift=on_m)
-                    found.append((a, z, k, sh))
+                    if k not in shift_at:
+                        sh = depenetrate(local[k, :nh], sdf) if depen else np.zeros(3)
+                        if settle_gap is not None:
+                            sh = sh + settle(local[k, :nh] + torch.as_tensor(sh, dtype=torch.float32), sdf,
+                                             gap=settle_gap, max_shift=on_m)
+                        shift_at[k] = sh
+                    found.append((a, z, k, shift_at[k]))
                 return found
 
             mask = held[:, h].copy()

@@ -121,6 +121,18 @@ def paper_metrics(pred: MotionGeometry, true: MotionGeometry) -> dict[str, float
     return out
 
 
+def moving_frames(obj_rot: np.ndarray, obj_transl: np.ndarray) -> np.ndarray:
+    """(T,) frames where the object moves (to or from the next frame: > 0.1 mm or any rotation)."""
+    T = len(obj_transl)
+    moving = np.zeros(T, bool)
+    if T > 1:
+        step = np.linalg.norm(np.diff(obj_transl, axis=0), axis=1) > 1e-4
+        rel = np.einsum("tij,tkj->tik", obj_rot[1:], obj_rot[:-1])
+        moving[1:] = step | (np.abs(np.einsum("tii->t", rel) - 3) > 1e-5)
+        moving[:-1] |= moving[1:]
+    return moving
+
+
 def plausibility_metrics(m: MotionGeometry, body_ids_no_hands: np.ndarray | None = None,
                          support_mm: float = 15.0) -> dict[str, float]:
     """Ground-truth-free checks of one motion (see module doc)."""
@@ -131,12 +143,7 @@ def plausibility_metrics(m: MotionGeometry, body_ids_no_hands: np.ndarray | None
     pen = deepest[near] if near.any() else np.zeros(1)
     # support: frames where the object moves or is above its rest height need a hand within support_mm
     c = m.obj_transl
-    moving = np.zeros(T, bool)
-    if T > 1:
-        step = np.linalg.norm(np.diff(c, axis=0), axis=1) > 1e-4
-        rot_step = np.abs(np.einsum("tii->t", np.einsum("tij,tkj->tik", m.obj_rot[1:], m.obj_rot[:-1])) - 3) > 1e-5
-        moving[1:] = step | rot_step
-        moving[:-1] |= moving[1:]
+    moving = moving_frames(m.obj_rot, c)
     rest_z = c[:, 2].min()
     lifted = c[:, 2] > rest_z + 0.01
     need = moving | lifted

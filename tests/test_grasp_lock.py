@@ -125,11 +125,17 @@ def test_lock_lets_go_where_the_arm_cannot_reach(scene):
     assert torch.allclose(out[20:, J["right_elbow"]], rm[20:, J["right_elbow"]], atol=1e-6)
 
 
-def test_depenetrate_moves_a_sunken_hand_out_along_the_surface_normal():
+@pytest.fixture(scope="module")
+def box_sdf():
+    """A 10 cm cube's SDF grid, centred at the origin."""
     import trimesh
 
     m = trimesh.creation.box((0.1, 0.1, 0.1))
-    sdf = object_from_arrays(m.vertices, m.faces).sdf_grid(48)
+    return object_from_arrays(m.vertices, m.faces).sdf_grid(48)
+
+
+def test_depenetrate_moves_a_sunken_hand_out_along_the_surface_normal(box_sdf):
+    sdf = box_sdf
     rng = np.random.default_rng(1)
     pts = torch.as_tensor(rng.uniform(-0.02, 0.02, (200, 3)), dtype=torch.float32)
     pts[:, 0] = pts[:, 0].abs() + 0.04  # a blob over the +x face, its deepest point 1 cm inside
@@ -159,11 +165,8 @@ def test_unsink_moves_a_sunken_hand_out(scene):
     assert torch.equal(out[:4], rm[:4])
 
 
-def test_settle_brings_a_hovering_hand_onto_the_surface():
-    import trimesh
-
-    m = trimesh.creation.box((0.1, 0.1, 0.1))
-    sdf = object_from_arrays(m.vertices, m.faces).sdf_grid(48)
+def test_settle_brings_a_hovering_hand_onto_the_surface(box_sdf):
+    sdf = box_sdf
     rng = np.random.default_rng(2)
     pts = torch.as_tensor(rng.uniform(-0.02, 0.02, (200, 3)), dtype=torch.float32)
     pts[:, 0] = pts[:, 0].abs() + 0.056  # a blob over the +x face, its nearest point 6 mm away

@@ -270,15 +270,14 @@ def _second_grasp(body, betas, second, prim, first, H, ref, sdf, extent, grasp_c
     obstacle = lambda p: tree.query(p)[0] - 0.004  # noqa: E731  (clearance to the first hand's skin)
     hand_b = HandGeometry(body, betas, second)
     n_a = prim.R_ow @ np.array([0, -1.0, 0])  # the first palm's normal, object frame
+    sh = ref["shoulder"][second]
+    a_sh = H[:3, :3].T @ np.array([H[0, 3] - sh[0], H[1, 3] - sh[1], 0.0])  # from the second shoulder
     a_obj = np.array([-n_a[0], -n_a[1], 0.0])
     if np.linalg.norm(a_obj) < 0.3:  # the first hand is on top: come from the second shoulder
-        sh = ref["shoulder"][second]
-        a_obj = H[:3, :3].T @ np.array([H[0, 3] - sh[0], H[1, 3] - sh[1], 0.0])
+        a_obj = a_sh.copy()
     a_obj /= np.linalg.norm(a_obj)
     # the side opposite the first palm is where its fingers wrap: if that fails, the two sides
     # at right angles to it, the one facing the receiving shoulder first
-    sh = ref["shoulder"][second]
-    a_sh = H[:3, :3].T @ np.array([H[0, 3] - sh[0], H[1, 3] - sh[1], 0.0])
     sides = sorted((_rot([0, 0, 1], s) @ a_obj for s in (np.pi / 2, -np.pi / 2)), key=lambda a: -float(a @ a_sh))
     kind = "top" if (grasp_class == "flat" or extent[2] < 0.045) else ("pinch" if grasp_class == "pinch" else "power")
     for a in [a_obj] + sides:
