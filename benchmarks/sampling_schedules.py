@@ -66,6 +66,7 @@ VARIANTS = {
     "fast, lock without settling or support": dict(options={"lock_settle": None, "lock_support": 0}),
     "fast, lock without settling": dict(options={"lock_settle": None}),
     "fast, lock without support": dict(options={"lock_support": 0}),
+    "fast, lock without leaning (session 6)": dict(options={"lock_lean": False}),
     "fast, no cross-fade (all overlap imposed)": dict(options={"blend_frames": 0}),
     "fast, no guidance, blend 5": dict(guidance=False, options={"blend_frames": 5}),
     "fast, body betas0 +2 (tall)": dict(betas=(2.0,) + (0.0,) * 9),

@@ -84,7 +84,8 @@ class DiffGraspSettings(bpy.types.PropertyGroup):
     guide_ho: BoolProperty(name="Hand-object", default=True)
     guide_feet: BoolProperty(name="Feet", default=True)
     lock_grasp: BoolProperty(name="Lock hands to the object", default=True,
-                             description="Held hands move rigidly with the object (no sliding); the fast sampler only")
+                             description="Held hands move rigidly with the object (no sliding; the torso leans where the arm alone "
+                                         "cannot reach); the fast sampler only")
     seed: IntProperty(name="Seed", default=0, min=0)
     candidates: IntProperty(name="Candidates", default=1, min=1, max=16,
                             description="Generate several and keep the most plausible")

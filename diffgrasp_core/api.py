@@ -458,7 +458,8 @@ def generate(req: GraspRequest, progress=None, cancel: threading.Event | None = 
     if cfg.lock and cfg.guidance and baseline is None:
         report(0.9, "grasp lock")
         t1 = time.perf_counter()
-        plans = grasp_lock.lock_result(scene, res, cancel, settle_gap=cfg.lock_settle, support=cfg.lock_support)
+        plans = grasp_lock.lock_result(scene, res, cancel, settle_gap=cfg.lock_settle, support=cfg.lock_support,
+                                           lean=cfg.lock_lean)
         timings["lock"] = time.perf_counter() - t1
     report(0.9, "ranking")
     t1 = time.perf_counter()
@@ -468,7 +469,8 @@ def generate(req: GraspRequest, progress=None, cancel: threading.Event | None = 
     motions = []
     for rank, i in enumerate(order):
         check_cancel(cancel)
-        m = _to_request_frames(res, i, scene, t15, times, frames, req.fps, R, t, betas, gender, body, plans[i])
+        m = _to_request_frames(res, i, scene, t15, times, frames, req.fps, R, t, betas, gender, body, plans[i],
+                               lean=cfg.lock_lean)
         m.seed, m.score = seeds[i], scores[i]
         m.warnings = list(warnings) + m.warnings
         motions.append(m)
@@ -488,7 +490,8 @@ def generate(req: GraspRequest, progress=None, cancel: threading.Event | None = 
     return best
 
 
-def _to_request_frames(res, i, scene, t15, times, frames, fps, R, t, betas, gender, body, plan=None) -> GraspMotion:
+def _to_request_frames(res, i, scene, t15, times, frames, fps, R, t, betas, gender, body, plan=None,
+                       lean: bool = True) -> GraspMotion:
     """Candidate i at 15 Hz -> the request's frames (positions linearly, rotations slerp); with
     a grasp-lock plan, the held hands are locked again at the request's own frames (exact there)."""
     rm = res.rotmats[i].numpy().astype(np.float64)  # (L, 55, 3, 3)
@@ -498,7 +501,7 @@ def _to_request_frames(res, i, scene, t15, times, frames, fps, R, t, betas, gend
     if plan is not None:
         lp_req = plan.at(t15, times)
         Rm_t, rep = grasp_lock.lock(body, torch.as_tensor(betas), torch.as_tensor(Rm), torch.as_tensor(trm),
-                                    torch.as_tensor(R), torch.as_tensor(t), scene.sdf, lp_req)
+                                    torch.as_tensor(R), torch.as_tensor(t), scene.sdf, lp_req, lean=lean)
         Rm = Rm_t.numpy()
         # only where the object moves does a loose hand show (the approach to a resting object may
         # be let go of without harm)

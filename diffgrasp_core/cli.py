@@ -324,7 +324,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="fast (default) or paper: the authors' 1000-step sampler with their guidance schedule")
     ge.add_argument("--no-guidance", action="store_true", help="plain sampling, no reconstruction guidance")
     ge.add_argument("--no-lock", action="store_true",
-                    help="leave held hands as sampled (by default they are locked to the object: no sliding)")
+                    help="leave held hands as sampled (by default they are locked to the object: no sliding; "
+                         "the torso leans where the arm alone cannot reach)")
     ge.add_argument("--samples", type=int, default=1, help="candidates, ranked by plausibility (best -> OUT.npz)")
     ge.add_argument("--body-model", default=None, help="folder with your SMPL-X files (default: the free body)")
     ge.add_argument("--gender", default="neutral", help="neutral, male or female (with real SMPL-X files)")

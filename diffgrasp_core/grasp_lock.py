@@ -20,7 +20,10 @@ paper-faithful sampler skips it):
    smallest rotation, which keeps the elbow's swivel), the wrist takes the target rotation.
    Only the shoulder, elbow, wrist and finger rotations of the locked hand change; the body,
    the other arm and every frame outside the segments and their ramps are left exactly as
-   they were. Where a target is beyond the arm's reach the lock lets go (``apply``).
+   they were - except where a fully held target is beyond the arm's reach: there the torso
+   first leans towards it (``lean``: the three spine joints and the collars, as little and as
+   smoothly as brings the shoulder within reach; pelvis, legs and feet unchanged), and only
+   where it still cannot reach does the lock let go (``apply``).
 4. **Un-sinking.** Frames not fully held where a hand still sinks into the object: the hand is
    moved out along the SDF's normal by the same arm IK (``unsink``).
 
@@ -380,14 +383,105 @@ def _apply(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: 
     return rm, resid
 
 
+TORSO = (J["spine1"], J["spine2"], J["spine3"])
+
+
+def lean(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
+         obj_transl: torch.Tensor, weight: np.ndarray, lp: LockPlan, slack: float = 0.005, max_angle: float = 0.35,
+         window: int = 10, iters: int = 25, tol: float = 0.005) -> tuple[torch.Tensor, np.ndarray]:
+    """Where a fully locked wrist's target is beyond its arm's reach (the model left the body too far
+    from where the object goes), the torso leans towards it: small rotations of the three spine
+    joints and both collars, as little and as smooth over time as brings every locked shoulder
+    within reach (arm length less ``slack``; only where the target is beyond it by more than
+    ``tol``) - the whole body reaches, not the arm alone. The
+    pelvis, legs and feet do not move, nor does any frame farther than ``window`` frames from one
+    out of reach by more than ``tol``. Solved for all frames at once (L-BFGS on the shoulders' forward kinematics,
+    each rotation at most ``max_angle`` rad per axis). Returns rotmats (float64) and
+    the shortfall left per frame and hand (m, 0 where within reach)."""
+    dt = torch.float64
+    rm = rotmats.to(dt).clone()
+    short = np.zeros(weight.shape)
+    W = torch.as_tensor(weight, dtype=dt)
+    if not (W > 0).any():
+        return rm, short
+    bdt = body.v_template.dtype
+    b = betas.reshape(1, -1).to(bdt)
+    n = fmt.NUM_BODY_JOINTS + 1
+    rest = body.rest_joints(b)[0].to(dt)
+    tr = transl.to(dt)
+    Ro, to = obj_rot.to(dt), obj_transl.to(dt)
+    with torch.no_grad():
+        out = body(rm.to(bdt), b, tr.to(bdt))
+        P = out.joints.to(dt)
+    # only fully held frames lean (a ramp out of reach lets go instead: ``apply``)
+    full = W >= 1 - 1e-9
+    targets, reach, sh_ids = {}, {}, {}
+    for h in (0, 1):
+        _, s, e, w = CHAINS[h]
+        rel_p = torch.as_tensor(lp.rel_pos[:, h], dtype=dt)
+        P_lock = torch.einsum("tij,tj->ti", Ro, rel_p) + to
+        targets[h] = P[:, w] + W[:, h, None] * (P_lock - P[:, w])
+        reach[h] = float((rest[e] - rest[s]).norm() + (rest[w] - rest[e]).norm()) - slack
+        sh_ids[h] = s
+
+    def shortfall(r, sl=slice(None)):
+        joints, _ = body.forward_kinematics(r[:, :n], rest)
+        joints = joints + tr[sl, None]
+        return torch.stack([((targets[h][sl] - joints[:, sh_ids[h]]).norm(dim=-1) - reach[h]).clamp_min(0)
+                            * full[sl, h] for h in (0, 1)], 1)  # (frames, 2)
+
+    with torch.no_grad():
+        s0 = shortfall(rm)
+    need = (s0 > tol).any(1).numpy()
+    if not need.any():
+        return rm, s0.numpy()
+    joints_ = list(TORSO) + [CHAINS[0][0], CHAINS[1][0]]
+    # only frames within ``window`` of a shortfall may lean (the others stay exactly as they were);
+    # solved on the span of those frames
+    free_all = minimum_filter1d((~need).astype(np.uint8), 2 * window + 1, mode="nearest") == 0
+    lo, hi = np.flatnonzero(free_all)[[0, -1]]
+    sl = slice(int(lo), int(hi) + 1)
+    free = torch.as_tensor(free_all[sl])
+    sub = rm[sl]
+    base = sub[:, joints_]
+    theta = torch.zeros(len(sub), len(joints_), 3, dtype=dt, requires_grad=True)
+
+    def leaned(th):
+        aa = max_angle * torch.tanh(th / max_angle) * free[:, None, None]  # each component at most max_angle
+        r = sub.clone()
+        r[:, joints_] = base @ axis_angle_to_matrix(aa)
+        return r
+
+    opt = torch.optim.LBFGS([theta], lr=1.0, max_iter=iters, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        sf = shortfall(leaned(theta), sl)
+        loss = (sf / 0.01).pow(2).sum() + 0.1 * (theta / 0.1).pow(2).sum() \
+            + 10.0 * ((theta[1:] - theta[:-1]) / 0.1).pow(2).sum()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    with torch.no_grad():
+        rm[sl] = leaned(theta.detach())
+        short = shortfall(rm).numpy()
+    return rm, short
+
+
 def apply(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
-          obj_transl: torch.Tensor, lp: LockPlan, reach_tol: float = 0.01) -> tuple[torch.Tensor, dict]:
+          obj_transl: torch.Tensor, lp: LockPlan, reach_tol: float = 0.01, lean_torso: bool = True
+          ) -> tuple[torch.Tensor, dict]:
     """rotmats (T, 55, 3, 3) with the plan's hands locked, and a report. Where the arm cannot
     reach the locked wrist (the model left the body too far from where the object goes), the
+    torso first leans towards it (``lean``; ``lean_torso=False``: not); where it still cannot, the
     lock lets go gradually (full lock up to ``reach_tol`` of residual, none from twice that,
     smoothed over +-2 frames) and the hand keeps the model's own pose there, rather than being
     left short of the object with its grasp rotation (which pushes the fingers into it)."""
     w = np.asarray(lp.weight, dtype=np.float64)
+    leaned_rm, _ = lean(body, betas, rotmats, transl, obj_rot, obj_transl, w, lp) if lean_torso else (rotmats, None)
+    leaned = int((leaned_rm.to(rotmats.dtype)[:, list(TORSO)] != rotmats[:, list(TORSO)]).flatten(1).any(1).sum())
+    rotmats_in, rotmats = rotmats, leaned_rm
     rm, resid = _apply(body, betas, rotmats, transl, obj_rot, obj_transl, w, lp)
     released = [0, 0]
     released_mask = np.zeros(w.shape, bool)
@@ -398,13 +492,16 @@ def apply(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: t
         w2 = w * keep
         released_mask = (w > 0) & (w2 < w - 1e-6)
         released = [int(released_mask[:, h].sum()) for h in (0, 1)]
+        if lean_torso and (released_mask & (w >= 1 - 1e-9)).any():  # no leaning towards a hold let go of
+            rotmats, _ = lean(body, betas, rotmats_in, transl, obj_rot, obj_transl, w2, lp)
+            leaned = int((rotmats.to(rotmats_in.dtype)[:, list(TORSO)] != rotmats_in[:, list(TORSO)]).flatten(1).any(1).sum())
         rm, resid = _apply(body, betas, rotmats, transl, obj_rot, obj_transl, w2, lp)
         w = w2
     full = w >= 1 - 1e-9
-    report = {"weight": w, "locked_frames": [int((w[:, h] > 0).sum()) for h in (0, 1)],
+    report = {"weight": w, "locked_frames": [int((w[:, h] > 0).sum()) for h in (0, 1)], "leaned_frames": leaned,
               "released_frames": released, "released": released_mask,
               "residual_m": [float(resid[full[:, h], h].max()) if full[:, h].any() else 0.0 for h in (0, 1)]}
-    return rm.to(rotmats.dtype), report
+    return rm.to(rotmats_in.dtype), report
 
 
 def unsink(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
@@ -451,14 +548,15 @@ def unsink(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: 
 
 
 def lock(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
-         obj_transl: torch.Tensor, sdf, lp: LockPlan) -> tuple[torch.Tensor, dict]:
-    """``apply`` the plan, then ``unsink`` the frames it does not hold."""
-    rm, rep = apply(body, betas, rotmats, transl, obj_rot, obj_transl, lp)
+         obj_transl: torch.Tensor, sdf, lp: LockPlan, lean: bool = True) -> tuple[torch.Tensor, dict]:
+    """``apply`` the plan (``lean``: the torso may lean to reach), then ``unsink`` the frames it does not hold."""
+    rm, rep = apply(body, betas, rotmats, transl, obj_rot, obj_transl, lp, lean_torso=lean)
     rm, rep2 = unsink(body, betas, rm, transl, obj_rot, obj_transl, sdf, rep.pop("weight"))
     return rm, {**rep, **rep2}
 
 
-def lock_result(scene, res, cancel=None, settle_gap: float | None = 0.001, support: int = 15) -> list[LockPlan]:
+def lock_result(scene, res, cancel=None, settle_gap: float | None = 0.001, support: int = 15,
+                lean: bool = True) -> list[LockPlan]:
     """Lock every candidate of a sampling result (``sampling.SampleResult``, 15 Hz) in place;
     returns each candidate's plan (for the request's frames)."""
     plans = []
@@ -467,6 +565,6 @@ def lock_result(scene, res, cancel=None, settle_gap: float | None = 0.001, suppo
         lp = plan(scene.body, scene.betas, res.rotmats[i], res.transl[i], scene.obj_rot, scene.obj_transl, scene.sdf,
                   scene.hand_ids, settle_gap=settle_gap, support=support)
         res.rotmats[i], _ = lock(scene.body, scene.betas, res.rotmats[i], res.transl[i], scene.obj_rot,
-                                 scene.obj_transl, scene.sdf, lp)
+                                 scene.obj_transl, scene.sdf, lp, lean=lean)
         plans.append(lp)
     return plans

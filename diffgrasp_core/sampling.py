@@ -53,6 +53,7 @@ class SamplerConfig:
     lock: bool = False  # after sampling, held hands move rigidly with the object (grasp_lock.py; our addition)
     lock_settle: float | None = 0.001  # a held hand hovering farther than this (m) is moved onto the surface (None: not)
     lock_support: int = 15  # frames (15 Hz) a hold may be extended where the object moves with no hand on it (0: not)
+    lock_lean: bool = True  # where a held wrist is beyond the arm's reach, the torso leans towards it (grasp_lock.lean)
     guide: GuidanceConfig = GuidanceConfig()
 
     def replace(self, **kw) -> "SamplerConfig":

@@ -228,3 +228,39 @@ def test_plan_holds_on_while_the_object_still_moves(scene):
         v = body(out, torch.zeros(1, 10), tr, vertices=hand).vertices
     d = sdf.query(torch.einsum("tji,tkj->tki", R, v - t2[:, None])).min(1).values
     assert float(d[18:].max()) < 0.004  # held to the end
+
+
+def test_lock_leans_the_torso_where_the_arm_alone_cannot_reach(scene):
+    body, rm, tr, R, t, sdf, ids = scene
+    lp = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t, sdf, ids, support=0)
+    J = fmt.JOINT_INDEX
+    with torch.no_grad():
+        P = body(rm, torch.zeros(1, 10), tr).joints
+    rest = body.rest_joints(torch.zeros(1, 10))[0]
+    arm = float((rest[J["right_elbow"]] - rest[J["right_shoulder"]]).norm()
+                + (rest[fmt.RIGHT_WRIST] - rest[J["right_elbow"]]).norm())
+    sh, wr = P[12, J["right_shoulder"]], P[12, fmt.RIGHT_WRIST]
+    d = (wr - sh) / (wr - sh).norm()
+    beyond = arm - float((wr - sh).norm()) + 0.05  # 5 cm beyond the straight arm
+    t_far = t.clone()
+    t_far[12:] += beyond * d
+    out0, rep0 = grasp_lock.apply(body, torch.zeros(10), rm, tr, R, t_far, lp, lean_torso=False)
+    assert rep0["released_frames"][1] >= 10 and rep0["leaned_frames"] == 0  # the arm alone lets go
+    out, rep = grasp_lock.apply(body, torch.zeros(10), rm, tr, R, t_far, lp)
+    assert rep["released_frames"] == [0, 0] and rep["residual_m"][1] < 0.01  # the body reaches
+    assert rep["leaned_frames"] >= 12
+    # the hand holds the object where it went
+    hand = body.vertex_set("right_hand")
+    full = lp.weight[:, 1] >= 1
+    after = _object_frame(body, out, tr, R, t_far, hand)[full]
+    assert float((after - after[0]).norm(dim=-1).median()) < 2e-3
+    # only the spine, the collars, the right arm and the right fingers moved; the pelvis, legs and feet did not
+    moved = {J["spine1"], J["spine2"], J["spine3"], J["left_collar"], J["right_collar"], J["right_shoulder"],
+             J["right_elbow"], fmt.RIGHT_WRIST, *fmt.RIGHT_HAND_JOINTS}
+    keep = [j for j in range(55) if j not in moved]
+    assert torch.equal(out[:, keep], rm[:, keep])
+    # each leaning rotation is small (at most 0.35 rad per axis), and none where nothing is held
+    ang = (torch.einsum("tjii->tj", rm[:, [J["spine1"], J["spine2"], J["spine3"]]].transpose(-1, -2)
+                        @ out[:, [J["spine1"], J["spine2"], J["spine3"]]]).clamp(-1, 3) - 1) / 2
+    assert float(torch.arccos(ang.clamp(-1, 1)).max()) < 0.61
+    assert torch.equal(out[:2], rm[:2])
