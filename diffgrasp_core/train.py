@@ -2,7 +2,8 @@
 
 Single process on CPU or GPU, or several through ``torchrun`` (DistributedDataParallel; gloo on
 CPU, nccl on GPU). Resumable: ``OUT/checkpoint/`` holds weights, optimiser state and the step
-(safetensors + JSON); rerunning the same command continues from it. ``OUT`` itself always holds
+(safetensors + JSON) and the weights' moving average (``ema``, what is validated and released);
+rerunning the same command continues from it. ``OUT`` itself always holds
 the latest released-format model (config.json, model.safetensors, stats.safetensors) and
 ``train_log.jsonl`` (one line of losses per log interval).
 """
@@ -44,6 +45,7 @@ class TrainConfig:
     stride: int = 15
     contact_threshold: float = 0.01
     grad_clip: float = 1.0
+    ema: float = 0.999  # decay of the weights' exponential moving average (what is validated and released); 0: off
     bps_cache: bool = True  # per-window BPS cached on local disk (.cache/diffgrasp/bps)
     bf16: bool | None = None  # autocast the network in bfloat16 (fp32 losses); None: on GPUs and on CPUs where it is faster
     body: str | None = None  # SMPL-X folder; None = the bundled free body
@@ -82,13 +84,15 @@ def compute_stats(ds, n: int, seed: int, target=None) -> NormStats:
     return NormStats.compute(torch.cat(motions), torch.cat(objs), torch.cat(bps))
 
 
-def _save_ckpt(folder: Path, net, opt, step: int, extra: dict) -> None:
+def _save_ckpt(folder: Path, net, opt, step: int, extra: dict, ema_net=None) -> None:
     from safetensors.torch import save_file
 
     tmp = folder.with_name(folder.name + ".tmp")
     tmp.mkdir(parents=True, exist_ok=True)
     net = getattr(net, "module", net)
     save_file({k: v.detach().contiguous().cpu() for k, v in net.state_dict().items()}, str(tmp / "model.safetensors"))
+    if ema_net is not None:
+        save_file({k: v.detach().contiguous().cpu() for k, v in ema_net.state_dict().items()}, str(tmp / "ema.safetensors"))
     names = {id(p): n for n, p in net.named_parameters()}
     ost = {}
     for group in opt.param_groups:
@@ -108,7 +112,7 @@ def _save_ckpt(folder: Path, net, opt, step: int, extra: dict) -> None:
 def _load_ckpt(folder: Path, net, opt) -> int:
     from safetensors.torch import load_file
 
-    net.load_state_dict(load_file(str(folder / "model.safetensors")))
+    net.load_state_dict(load_file(str(folder / "model.safetensors")))  # (the EMA's own file: train())
     ost = load_file(str(folder / "optim.safetensors"))
     params = dict(net.named_parameters())
     for key, v in ost.items():
@@ -165,7 +169,7 @@ def train(cfg: TrainConfig, progress=print) -> Path:
         torch.distributed.barrier()
     elif cfg_path.exists():
         old = json.loads(cfg_path.read_text())
-        keep = ("steps", "log_every", "ckpt_every", "val_every", "workers")
+        keep = ("steps", "log_every", "ckpt_every", "val_every", "workers", "ema")
         a = {k: v for k, v in old.items() if k not in keep}
         b = {k: v for k, v in json.loads(json.dumps(cfg.to_dict())).items() if k not in keep}
         if a != b:
@@ -220,6 +224,20 @@ def train(cfg: TrainConfig, progress=print) -> Path:
         net.load_state_dict({k: v.float() for k, v in init.net.state_dict().items()})
         step = int(init.config.get("steps", 0))
         say(f"started from the model in {cfg.init} (trained {step} steps; fresh optimiser state)")
+    ema_net, ema_updates = None, 0
+    if cfg.ema > 0:  # the weights' moving average: a copy of the network, never trained directly
+        import copy
+
+        ema_net = copy.deepcopy(net).eval()
+        for p_ in ema_net.parameters():
+            p_.requires_grad_(False)
+        if (ck / "ema.safetensors").exists():
+            from safetensors.torch import load_file
+
+            ema_net.load_state_dict(load_file(str(ck / "ema.safetensors")))
+            ema_updates = int(json.loads((ck / "state.json").read_text()).get("ema_updates", 0))
+        say(f"weights' moving average: decay {cfg.ema}" + (f" (resumed, {ema_updates} updates)" if ema_updates
+                                                           else " (from the current weights)"))
     model = torch.nn.parallel.DistributedDataParallel(net) if ws > 1 else net
     say(f"network '{cfg.preset}': {net.num_parameters() / 1e6:.2f} M parameters, device {device}, world size {ws}")
     sched = DDPMScheduler(net_cfg.max_steps)
@@ -260,7 +278,7 @@ def train(cfg: TrainConfig, progress=print) -> Path:
         sdf = (sdf_bank[0][oi], sdf_bank[1][oi], sdf_bank[2][oi])
         return diffgrasp_losses(x0_hat.float(), x0, batch, stats, body, sdf, cfg.loss)
 
-    def validate():
+    def validate():  # the weights that are released: the moving average where there is one
         net.eval()
         g = torch.Generator().manual_seed(1234)
         tot, cnt = {}, 0
@@ -268,7 +286,7 @@ def train(cfg: TrainConfig, progress=print) -> Path:
             for s in range(0, min(cfg.val_windows, len(val)), cfg.batch):
                 items = [val[i] for i in range(s, min(s + cfg.batch, cfg.val_windows, len(val)))]
                 batch = _to({k: torch.stack([it[k] for it in items]) for k in items[0]}, device)
-                ls = loss_on(batch, val_sdf, g, module=net)  # unwrapped: rank 0 alone, no collectives
+                ls = loss_on(batch, val_sdf, g, module=ema_net if ema_net is not None else net)  # unwrapped: rank 0 alone, no collectives
                 for k, v in ls.items():
                     tot[k] = tot.get(k, 0.0) + float(v) * len(items)
                 cnt += len(items)
@@ -288,6 +306,14 @@ def train(cfg: TrainConfig, progress=print) -> Path:
             torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
         opt.step()
         step += 1
+        if ema_net is not None:  # (warm-up: early in training the average follows the weights more closely)
+            d = min(cfg.ema, step / (step + 9))
+            with torch.no_grad():
+                ep, npar = list(ema_net.parameters()), list(net.parameters())
+                torch._foreach_lerp_(ep, npar, 1 - d)
+                for eb, nb in zip(ema_net.buffers(), net.buffers()):
+                    eb.copy_(nb)
+            ema_updates += 1
         for k, v in losses.items():
             acc[k] = acc.get(k, 0.0) + float(v.detach())
         if rank == 0 and (step % cfg.log_every == 0 or step == cfg.steps):
@@ -304,14 +330,15 @@ def train(cfg: TrainConfig, progress=print) -> Path:
             log.flush()
             acc, t_last, s_last = {}, time.time(), step
         if rank == 0 and (step % cfg.ckpt_every == 0 or step == cfg.steps):
-            _save_ckpt(ck, net, opt, step, {"preset": cfg.preset})
+            _save_ckpt(ck, net, opt, step, {"preset": cfg.preset, "ema_updates": ema_updates}, ema_net)
+            rel = ema_net if ema_net is not None else net  # the released weights
             if task is None:
-                save_model(out, net, stats, torch.as_tensor(ds.basis),
+                save_model(out, rel, stats, torch.as_tensor(ds.basis),
                            {"train": cfg.to_dict(), "loss": dataclasses.asdict(cfg.loss), "steps": step,
                             "genders": contact["genders"], "guidance": {"contact_threshold": contact["wrist_threshold"]}},
                            extra={"hand_contact_rest": contact["hand_contact_rest"]})
             else:
-                save_model(out, net, stats, torch.as_tensor(ds.basis), {"train": cfg.to_dict(), "steps": step})
+                save_model(out, rel, stats, torch.as_tensor(ds.basis), {"train": cfg.to_dict(), "steps": step})
     if log:
         log.close()
     if ws > 1:
@@ -326,7 +353,7 @@ def add_train_args(p) -> None:
     p.add_argument("--config", default="small", help="network preset: small, paper or tiny")
     p.add_argument("--out", required=True, help="run folder (checkpoints, log, model)")
     for name, typ in (("steps", int), ("batch", int), ("lr", float), ("seed", int), ("workers", int),
-                      ("log_every", int), ("ckpt_every", int), ("val_every", int), ("stride", int)):
+                      ("log_every", int), ("ckpt_every", int), ("val_every", int), ("stride", int), ("ema", float)):
         p.add_argument(f"--{name.replace('_', '-')}", type=typ, default=None)
     p.add_argument("--body", default=None, help="SMPL-X folder (default: the bundled free body)")
     p.add_argument("--no-bf16", action="store_true", help="train the network in float32 (default: bfloat16 "
@@ -343,7 +370,7 @@ def add_train_args(p) -> None:
 
 def config_from_args(a) -> TrainConfig:
     kw = {k: getattr(a, k) for k in ("steps", "batch", "lr", "seed", "workers", "log_every", "ckpt_every",
-                                      "val_every", "stride") if getattr(a, k) is not None}
+                                      "val_every", "stride", "ema") if getattr(a, k) is not None}
     loss = {k: getattr(a, k) for k in ("w_diff", "w_recon", "w_inter") if getattr(a, k) is not None}
     if a.simple_recon:
         loss["contact_aware"] = False

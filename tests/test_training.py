@@ -125,6 +125,30 @@ def test_training_reduces_the_loss_and_saves_a_loadable_model(fixture_dir, tmp_p
         train(_cfg(fixture_dir, tmp_path / "cont2", steps=180, init=str(out), preset="small"), progress=lambda *a: None)
 
 
+def test_released_weights_are_the_moving_average(fixture_dir, tmp_path):
+    from safetensors.torch import load_file
+
+    out = train(_cfg(fixture_dir, tmp_path / "run", steps=20, log_every=10, ckpt_every=10, val_every=10),
+                progress=lambda *a: None)
+    ck = out / "checkpoint"
+    raw, ema = load_file(str(ck / "model.safetensors")), load_file(str(ck / "ema.safetensors"))
+    rel = load_model(out).net.state_dict()
+    assert json.loads((ck / "state.json").read_text())["ema_updates"] == 20
+    key = next(k for k in raw if raw[k].dtype.is_floating_point and raw[k].numel() > 100)
+    assert not torch.allclose(raw[key], ema[key])  # the average lags the weights
+    assert all(torch.equal(rel[k], ema[k]) for k in ema)  # and it is what is released
+    # resumed: the average goes on from where it was
+    out = train(_cfg(fixture_dir, tmp_path / "run", steps=30, log_every=10, ckpt_every=10, val_every=10),
+                progress=lambda *a: None)
+    assert json.loads((ck / "state.json").read_text())["ema_updates"] == 30
+    # switched off: no average, the weights themselves are released
+    out = train(_cfg(fixture_dir, tmp_path / "plain", steps=10, log_every=10, ckpt_every=10, val_every=10, ema=0.0),
+                progress=lambda *a: None)
+    assert not (out / "checkpoint" / "ema.safetensors").exists()
+    raw = load_file(str(out / "checkpoint" / "model.safetensors"))
+    assert all(torch.equal(load_model(out).net.state_dict()[k], raw[k]) for k in raw)
+
+
 def test_checkpoint_errors(tmp_path, fixture_dir):
     with pytest.raises(CheckpointError, match="no config.json"):
         load_model(tmp_path)
