@@ -124,6 +124,7 @@ def main():
     ap.add_argument("--model", default=None)
     ap.add_argument("--clips", type=int, default=8)
     ap.add_argument("--split", default="test_objects")
+    ap.add_argument("--clip-seed", type=int, default=0, help="which seeded subset of the split's clips")
     ap.add_argument("--variants", default=None, help="names separated by | (default: all)")
     ap.add_argument("--out", default=None)
     ap.add_argument("--seams", action="store_true")
@@ -133,7 +134,7 @@ def main():
     for name in names:
         kw = dict(VARIANTS[name])  # options: SamplerConfig fields, guide_* for GuidanceConfig's
         t = time.time()
-        res[name] = evaluate(args.data, args.split, model=args.model, n_clips=args.clips, **kw)
+        res[name] = evaluate(args.data, args.split, model=args.model, n_clips=args.clips, clip_seed=args.clip_seed, **kw)
         print(f"{name}: {time.time() - t:.0f} s", {k: round(res[name][k], 4) for k in SHOW}, flush=True)
     print("\n| variant | " + " | ".join(SHOW) + " |")
     print("|---" * (len(SHOW) + 1) + "|")

@@ -80,12 +80,14 @@ def simplified_track(clip: Clip, keys: int) -> tuple[np.ndarray, np.ndarray]:
 
 def evaluate(data: str | Path, split: str, model: str | None = None, n_clips: int | None = 12, sampler: str = "fast",
              guidance: bool = True, options: dict | None = None, simplify: int | None = None, seed: int = 0,
-             samples: int = 1, betas: tuple | None = None, progress=None, method: str = "diffgrasp") -> dict:
-    """Mean metrics over the split's clips (or a seeded subset of ``n_clips``). ``betas``
+             samples: int = 1, betas: tuple | None = None, progress=None, method: str = "diffgrasp",
+             clip_seed: int = 0) -> dict:
+    """Mean metrics over the split's clips (or a subset of ``n_clips``, drawn with ``clip_seed``:
+    another seed gives another subset, e.g. for choosing between models). ``betas``
     replaces the subjects' shapes (a differently proportioned body: then only the plausibility
     metrics mean something, the ground truth has another body)."""
     idx = read_dataset(data)
-    clips = test_clips(data, split, n_clips)
+    clips = test_clips(data, split, n_clips, seed=clip_seed)
     body = get_body(None, "neutral")
     rows = []
     objects = {}
