@@ -25,7 +25,8 @@ paper-faithful sampler skips it):
    smoothly as brings the shoulder within reach; pelvis, legs and feet unchanged), and only
    where it still cannot reach does the lock let go (``apply``).
 4. **Un-sinking.** Frames not fully held where a hand still sinks into the object: the hand is
-   moved out along the SDF's normal by the same arm IK (``unsink``).
+   moved out along the SDF's normal by the same arm IK (``unsink``), again while it still sinks
+   (at most 3 passes: one pass is a first-order step and can leave a deep hand part-way in).
 
 Works at any frame rate: the plan (weights and anchors per frame) is made at the model's
 15 Hz and can be carried to the request's frames (``LockPlan.at``), where the lock runs again
@@ -548,11 +549,20 @@ def unsink(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: 
 
 
 def lock(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
-         obj_transl: torch.Tensor, sdf, lp: LockPlan, lean: bool = True) -> tuple[torch.Tensor, dict]:
-    """``apply`` the plan (``lean``: the torso may lean to reach), then ``unsink`` the frames it does not hold."""
+         obj_transl: torch.Tensor, sdf, lp: LockPlan, lean: bool = True, unsink_passes: int = 3
+         ) -> tuple[torch.Tensor, dict]:
+    """``apply`` the plan (``lean``: the torso may lean to reach), then ``unsink`` the frames it does
+    not hold - again while a hand still sinks deeper than its tolerance (each pass is one
+    first-order step out along the SDF's normal; at most ``unsink_passes``)."""
     rm, rep = apply(body, betas, rotmats, transl, obj_rot, obj_transl, lp, lean_torso=lean)
-    rm, rep2 = unsink(body, betas, rm, transl, obj_rot, obj_transl, sdf, rep.pop("weight"))
-    return rm, {**rep, **rep2}
+    w = rep.pop("weight")
+    moved = [0, 0]
+    for _ in range(unsink_passes):
+        rm, rep2 = unsink(body, betas, rm, transl, obj_rot, obj_transl, sdf, w)
+        if not any(rep2["unsunk_frames"]):
+            break
+        moved = [max(a, b) for a, b in zip(moved, rep2["unsunk_frames"])]
+    return rm, {**rep, "unsunk_frames": moved}
 
 
 def lock_result(scene, res, cancel=None, settle_gap: float | None = 0.001, support: int = 15,
