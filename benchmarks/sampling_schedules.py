@@ -67,6 +67,8 @@ VARIANTS = {
     "fast, lock without settling": dict(options={"lock_settle": None}),
     "fast, lock without support": dict(options={"lock_support": 0}),
     "fast, lock without leaning (session 6)": dict(options={"lock_lean": False}),
+    "fast, G_HO contact plan 7 cm": dict(options={"guide_contact_threshold": 0.07}),
+    "fast, G_HO contact plan 5 cm": dict(options={"guide_contact_threshold": 0.05}),
     "fast, no cross-fade (all overlap imposed)": dict(options={"blend_frames": 0}),
     "fast, no guidance, blend 5": dict(guidance=False, options={"blend_frames": 5}),
     "fast, body betas0 +2 (tall)": dict(betas=(2.0,) + (0.0,) * 9),
