@@ -371,7 +371,14 @@ def sampler_config(req: GraspRequest, model: LoadedModel | None = None) -> Sampl
 
 def generate(req: GraspRequest, progress=None, cancel: threading.Event | None = None) -> GraspMotion:
     """Generate a whole-body grasp motion for the request. ``progress(fraction, stage)`` is
-    called as work proceeds; setting ``cancel`` raises ``Cancelled`` within a second."""
+    called as work proceeds; setting ``cancel`` raises ``Cancelled`` within a second. Works
+    from inside a caller's ``torch.no_grad()`` or ``torch.inference_mode()`` (guidance and the
+    grasp lock need gradients: they are switched back on here)."""
+    with torch.inference_mode(False), torch.enable_grad():
+        return _generate(req, progress, cancel)
+
+
+def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None = None) -> GraspMotion:
     t_start = time.perf_counter()
     timings: dict = {}
 

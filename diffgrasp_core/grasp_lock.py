@@ -398,7 +398,14 @@ def lean(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
     pelvis, legs and feet do not move, nor does any frame farther than ``window`` frames from one
     out of reach by more than ``tol``. Solved for all frames at once (L-BFGS on the shoulders' forward kinematics,
     each rotation at most ``max_angle`` rad per axis). Returns rotmats (float64) and
-    the shortfall left per frame and hand (m, 0 where within reach)."""
+    the shortfall left per frame and hand (m, 0 where within reach). Works inside a caller's
+    ``no_grad`` or ``inference_mode`` (the solve needs gradients)."""
+    with torch.inference_mode(False), torch.enable_grad():
+        return _lean(body, betas.clone(), rotmats.clone(), transl.clone(), obj_rot.clone(), obj_transl.clone(),
+                     weight, lp, slack, max_angle, window, iters, tol)
+
+
+def _lean(body, betas, rotmats, transl, obj_rot, obj_transl, weight, lp, slack, max_angle, window, iters, tol):
     dt = torch.float64
     rm = rotmats.to(dt).clone()
     short = np.zeros(weight.shape)

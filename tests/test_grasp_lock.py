@@ -264,3 +264,15 @@ def test_lock_leans_the_torso_where_the_arm_alone_cannot_reach(scene):
                         @ out[:, [J["spine1"], J["spine2"], J["spine3"]]]).clamp(-1, 3) - 1) / 2
     assert float(torch.arccos(ang.clamp(-1, 1)).max()) < 0.61
     assert torch.equal(out[:2], rm[:2])
+
+
+def test_lean_works_inside_inference_mode(scene):
+    body, rm, tr, R, t, sdf, ids = scene
+    lp = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t, sdf, ids, support=0)
+    t_far = t.clone()
+    t_far[12:, 1] -= 0.12  # beyond the arm's reach: the torso must lean
+    out, rep = grasp_lock.apply(body, torch.zeros(10), rm, tr, R, t_far, lp)
+    with torch.inference_mode():
+        out2, rep2 = grasp_lock.apply(body, torch.zeros(10), rm, tr, R, t_far, lp)
+    assert rep["leaned_frames"] > 0 and rep2["leaned_frames"] == rep["leaned_frames"]
+    assert torch.allclose(out, out2)

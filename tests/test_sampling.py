@@ -324,3 +324,14 @@ def test_bf16_only_where_it_is_faster(tiny_model, monkeypatch):
     monkeypatch.setenv("DIFFGRASP_BF16", "1")
     assert Sampler(m, FAST).dtype == torch.bfloat16
     assert Sampler(m, FAST.replace(bf16=False)).dtype == torch.float32  # an explicit choice wins
+
+
+def test_generate_inside_a_callers_inference_mode(tiny_model, box):
+    """Guidance and the grasp lock need gradients: generate switches them back on."""
+    import torch
+
+    with torch.inference_mode():
+        m = generate(request(tiny_model, box))
+    with torch.no_grad():
+        m2 = generate(request(tiny_model, box))
+    assert m.poses.shape == m2.poses.shape and np.isfinite(m.poses).all()
