@@ -389,7 +389,7 @@ TORSO = (J["spine1"], J["spine2"], J["spine3"])
 
 def lean(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
          obj_transl: torch.Tensor, weight: np.ndarray, lp: LockPlan, slack: float = 0.005, max_angle: float = 0.35,
-         window: int = 10, iters: int = 25, tol: float = 0.005) -> tuple[torch.Tensor, np.ndarray]:
+         window: int = 10, iters: int = 25, tol: float = 0.005) -> tuple[torch.Tensor, int]:
     """Where a fully locked wrist's target is beyond its arm's reach (the model left the body too far
     from where the object goes), the torso leans towards it: small rotations of the three spine
     joints and both collars, as little and as smooth over time as brings every locked shoulder
@@ -397,8 +397,8 @@ def lean(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
     ``tol``) - the whole body reaches, not the arm alone. The
     pelvis, legs and feet do not move, nor does any frame farther than ``window`` frames from one
     out of reach by more than ``tol``. Solved for all frames at once (L-BFGS on the shoulders' forward kinematics,
-    each rotation at most ``max_angle`` rad per axis). Returns rotmats (float64) and
-    the shortfall left per frame and hand (m, 0 where within reach). Works inside a caller's
+    each rotation at most ``max_angle`` rad per axis). Returns rotmats (float64, a new tensor)
+    and the number of frames that lean. Works inside a caller's
     ``no_grad`` or ``inference_mode`` (the solve needs gradients)."""
     with torch.inference_mode(False), torch.enable_grad():
         return _lean(body, betas.clone(), rotmats.clone(), transl.clone(), obj_rot.clone(), obj_transl.clone(),
@@ -407,11 +407,10 @@ def lean(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
 
 def _lean(body, betas, rotmats, transl, obj_rot, obj_transl, weight, lp, slack, max_angle, window, iters, tol):
     dt = torch.float64
-    rm = rotmats.to(dt).clone()
-    short = np.zeros(weight.shape)
+    rm = rotmats.to(dt)  # (the caller's was cloned: ``lean``)
     W = torch.as_tensor(weight, dtype=dt)
     if not (W > 0).any():
-        return rm, short
+        return rm, 0
     bdt = body.v_template.dtype
     b = betas.reshape(1, -1).to(bdt)
     n = fmt.NUM_BODY_JOINTS + 1
@@ -442,7 +441,7 @@ def _lean(body, betas, rotmats, transl, obj_rot, obj_transl, weight, lp, slack, 
         s0 = shortfall(rm)
     need = (s0 > tol).any(1).numpy()
     if not need.any():
-        return rm, s0.numpy()
+        return rm, 0
     joints_ = list(TORSO) + [CHAINS[0][0], CHAINS[1][0]]
     # only frames within ``window`` of a shortfall may lean (the others stay exactly as they were);
     # solved on the span of those frames
@@ -473,8 +472,7 @@ def _lean(body, betas, rotmats, transl, obj_rot, obj_transl, weight, lp, slack, 
     opt.step(closure)
     with torch.no_grad():
         rm[sl] = leaned(theta.detach())
-        short = shortfall(rm).numpy()
-    return rm, short
+    return rm, int((rm[sl][:, joints_] != base).flatten(1).any(1).sum())
 
 
 def apply(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
@@ -487,9 +485,11 @@ def apply(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: t
     smoothed over +-2 frames) and the hand keeps the model's own pose there, rather than being
     left short of the object with its grasp rotation (which pushes the fingers into it)."""
     w = np.asarray(lp.weight, dtype=np.float64)
-    leaned_rm, _ = lean(body, betas, rotmats, transl, obj_rot, obj_transl, w, lp) if lean_torso else (rotmats, None)
-    leaned = int((leaned_rm.to(rotmats.dtype)[:, list(TORSO)] != rotmats[:, list(TORSO)]).flatten(1).any(1).sum())
-    rotmats_in, rotmats = rotmats, leaned_rm
+    rotmats_in = rotmats
+    if lean_torso:
+        rotmats, leaned = lean(body, betas, rotmats_in, transl, obj_rot, obj_transl, w, lp)
+    else:
+        leaned = 0
     rm, resid = _apply(body, betas, rotmats, transl, obj_rot, obj_transl, w, lp)
     released = [0, 0]
     released_mask = np.zeros(w.shape, bool)
@@ -501,8 +501,7 @@ def apply(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: t
         released_mask = (w > 0) & (w2 < w - 1e-6)
         released = [int(released_mask[:, h].sum()) for h in (0, 1)]
         if lean_torso and (released_mask & (w >= 1 - 1e-9)).any():  # no leaning towards a hold let go of
-            rotmats, _ = lean(body, betas, rotmats_in, transl, obj_rot, obj_transl, w2, lp)
-            leaned = int((rotmats.to(rotmats_in.dtype)[:, list(TORSO)] != rotmats_in[:, list(TORSO)]).flatten(1).any(1).sum())
+            rotmats, leaned = lean(body, betas, rotmats_in, transl, obj_rot, obj_transl, w2, lp)
         rm, resid = _apply(body, betas, rotmats, transl, obj_rot, obj_transl, w2, lp)
         w = w2
     full = w >= 1 - 1e-9

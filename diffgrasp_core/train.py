@@ -90,9 +90,9 @@ def _save_ckpt(folder: Path, net, opt, step: int, extra: dict, ema_net=None) -> 
     tmp = folder.with_name(folder.name + ".tmp")
     tmp.mkdir(parents=True, exist_ok=True)
     net = getattr(net, "module", net)
-    save_file({k: v.detach().contiguous().cpu() for k, v in net.state_dict().items()}, str(tmp / "model.safetensors"))
-    if ema_net is not None:
-        save_file({k: v.detach().contiguous().cpu() for k, v in ema_net.state_dict().items()}, str(tmp / "ema.safetensors"))
+    for name, m in (("model", net), ("ema", ema_net)):
+        if m is not None:
+            save_file({k: v.detach().contiguous().cpu() for k, v in m.state_dict().items()}, str(tmp / f"{name}.safetensors"))
     names = {id(p): n for n, p in net.named_parameters()}
     ost = {}
     for group in opt.param_groups:
@@ -112,7 +112,7 @@ def _save_ckpt(folder: Path, net, opt, step: int, extra: dict, ema_net=None) -> 
 def _load_ckpt(folder: Path, net, opt) -> int:
     from safetensors.torch import load_file
 
-    net.load_state_dict(load_file(str(folder / "model.safetensors")))  # (the EMA's own file: train())
+    net.load_state_dict(load_file(str(folder / "model.safetensors")))
     ost = load_file(str(folder / "optim.safetensors"))
     params = dict(net.named_parameters())
     for key, v in ost.items():
@@ -238,6 +238,7 @@ def train(cfg: TrainConfig, progress=print) -> Path:
             ema_updates = int(json.loads((ck / "state.json").read_text()).get("ema_updates", 0))
         say(f"weights' moving average: decay {cfg.ema}" + (f" (resumed, {ema_updates} updates)" if ema_updates
                                                            else " (from the current weights)"))
+    released = ema_net if ema_net is not None else net  # what is validated and saved as the model
     model = torch.nn.parallel.DistributedDataParallel(net) if ws > 1 else net
     say(f"network '{cfg.preset}': {net.num_parameters() / 1e6:.2f} M parameters, device {device}, world size {ws}")
     sched = DDPMScheduler(net_cfg.max_steps)
@@ -286,7 +287,7 @@ def train(cfg: TrainConfig, progress=print) -> Path:
             for s in range(0, min(cfg.val_windows, len(val)), cfg.batch):
                 items = [val[i] for i in range(s, min(s + cfg.batch, cfg.val_windows, len(val)))]
                 batch = _to({k: torch.stack([it[k] for it in items]) for k in items[0]}, device)
-                ls = loss_on(batch, val_sdf, g, module=ema_net if ema_net is not None else net)  # unwrapped: rank 0 alone, no collectives
+                ls = loss_on(batch, val_sdf, g, module=released)  # unwrapped: rank 0 alone, no collectives
                 for k, v in ls.items():
                     tot[k] = tot.get(k, 0.0) + float(v) * len(items)
                 cnt += len(items)
@@ -331,14 +332,13 @@ def train(cfg: TrainConfig, progress=print) -> Path:
             acc, t_last, s_last = {}, time.time(), step
         if rank == 0 and (step % cfg.ckpt_every == 0 or step == cfg.steps):
             _save_ckpt(ck, net, opt, step, {"preset": cfg.preset, "ema_updates": ema_updates}, ema_net)
-            rel = ema_net if ema_net is not None else net  # the released weights
             if task is None:
-                save_model(out, rel, stats, torch.as_tensor(ds.basis),
+                save_model(out, released, stats, torch.as_tensor(ds.basis),
                            {"train": cfg.to_dict(), "loss": dataclasses.asdict(cfg.loss), "steps": step,
                             "genders": contact["genders"], "guidance": {"contact_threshold": contact["wrist_threshold"]}},
                            extra={"hand_contact_rest": contact["hand_contact_rest"]})
             else:
-                save_model(out, rel, stats, torch.as_tensor(ds.basis), {"train": cfg.to_dict(), "steps": step})
+                save_model(out, released, stats, torch.as_tensor(ds.basis), {"train": cfg.to_dict(), "steps": step})
     if log:
         log.close()
     if ws > 1:
