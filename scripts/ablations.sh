@@ -2,9 +2,11 @@
 # The paper's ablations at one step count: six runs from scratch (the full loss as the reference,
 # without L_inter, without L_recon, without both, without L_inter + simple L_recon, without
 # PE^p), two at a time, then their rows (no guidance) on both test splits.
-#   bash scripts/ablations.sh DATA OUT STEPS [EVAL_JSON]
+#   [CLIPS=24] bash scripts/ablations.sh DATA OUT STEPS [EVAL_JSON]
 # Resumable: run it again (with the same or a larger STEPS) and every run goes on from its last
-# checkpoint. Session 5 ran it with STEPS=500 on 2 CPU cores (docs/EVALUATION.md "Ablations").
+# checkpoint (the learning rate is constant, so a larger STEPS simply trains on). CLIPS (default 8)
+# is the number of test clips per split. Session 5 ran it with STEPS=500, session 8 with STEPS=1000
+# CLIPS=24, on 2 CPU cores (docs/EVALUATION.md "Ablations").
 set -euo pipefail
 DATA=${1:?dataset folder}; OUT=${2:?runs folder}; STEPS=${3:?steps}; JSON=${4:-$OUT/ablations.json}
 cd "$(dirname "$0")/.."
@@ -23,5 +25,5 @@ for spec in "full=full loss" "nointer=without L_inter" "norecon=without L_recon"
             "simple=without L_inter, simple L_recon" "nope=without PE^p"; do
   A+=(--ablation "Ablation ($STEPS steps): ${spec#*=}=$OUT/${spec%%=*}")
 done
-.venv/bin/python benchmarks/evaluation_report.py --data "$DATA" --clips 8 --skip "DiffGrasp," --skip retrieval \
+.venv/bin/python benchmarks/evaluation_report.py --data "$DATA" --clips "${CLIPS:-8}" --skip "DiffGrasp," --skip retrieval \
   --skip Teacher "${A[@]}" --json "$JSON" --md "${JSON%.json}.md"
