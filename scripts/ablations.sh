@@ -25,5 +25,11 @@ for spec in "full=full loss" "nointer=without L_inter" "norecon=without L_recon"
             "simple=without L_inter, simple L_recon" "nope=without PE^p"; do
   A+=(--ablation "Ablation ($STEPS steps): ${spec#*=}=$OUT/${spec%%=*}")
 done
-.venv/bin/python benchmarks/evaluation_report.py --data "$DATA" --clips "${CLIPS:-8}" --skip "DiffGrasp," --skip retrieval \
-  --skip Teacher "${A[@]}" --json "$JSON" --md "${JSON%.json}.md"
+for split in test_objects test_subjects; do  # one process per split (2 cores)
+  .venv/bin/python benchmarks/evaluation_report.py --data "$DATA" --clips "${CLIPS:-8}" --splits "$split" \
+    --skip "DiffGrasp," --skip retrieval --skip Teacher "${A[@]}" --json "$OUT/eval_$split.json" \
+    --md "$OUT/eval_$split.md" > "$OUT/eval_$split.log" 2>&1 &
+done
+wait
+.venv/bin/python benchmarks/evaluation_report.py --data "$DATA" --tables-only --merge "$OUT/eval_test_objects.json" \
+  --merge "$OUT/eval_test_subjects.json" --json "$JSON" --md "${JSON%.json}.md"
