@@ -401,13 +401,13 @@ def lean(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
     and the number of frames that lean. Works inside a caller's
     ``no_grad`` or ``inference_mode`` (the solve needs gradients)."""
     with torch.inference_mode(False), torch.enable_grad():
-        return _lean(body, betas.clone(), rotmats.clone(), transl.clone(), obj_rot.clone(), obj_transl.clone(),
-                     weight, lp, slack, max_angle, window, iters, tol)
+        return _lean(body, betas.clone(), rotmats.to(torch.float64, copy=True), transl.clone(), obj_rot.clone(),
+                     obj_transl.clone(), weight, lp, slack, max_angle, window, iters, tol)
 
 
 def _lean(body, betas, rotmats, transl, obj_rot, obj_transl, weight, lp, slack, max_angle, window, iters, tol):
     dt = torch.float64
-    rm = rotmats.to(dt)  # (the caller's was cloned: ``lean``)
+    rm = rotmats  # a float64 copy of the caller's (``lean``)
     W = torch.as_tensor(weight, dtype=dt)
     if not (W > 0).any():
         return rm, 0

@@ -25,11 +25,14 @@ for spec in "full=full loss" "nointer=without L_inter" "norecon=without L_recon"
             "simple=without L_inter, simple L_recon" "nope=without PE^p"; do
   A+=(--ablation "Ablation ($STEPS steps): ${spec#*=}=$OUT/${spec%%=*}")
 done
+pids=()
 for split in test_objects test_subjects; do  # one process per split (2 cores)
+  rm -f "$OUT/eval_$split.json"  # never merge an earlier run's rows
   .venv/bin/python benchmarks/evaluation_report.py --data "$DATA" --clips "${CLIPS:-8}" --splits "$split" \
     --skip "DiffGrasp," --skip retrieval --skip Teacher "${A[@]}" --json "$OUT/eval_$split.json" \
     --md "$OUT/eval_$split.md" > "$OUT/eval_$split.log" 2>&1 &
+  pids+=($!)
 done
-wait
+for p in "${pids[@]}"; do wait "$p"; done  # a failed split stops the script (set -e)
 .venv/bin/python benchmarks/evaluation_report.py --data "$DATA" --tables-only --merge "$OUT/eval_test_objects.json" \
   --merge "$OUT/eval_test_subjects.json" --json "$JSON" --md "${JSON%.json}.md"
