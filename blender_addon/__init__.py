@@ -86,6 +86,9 @@ class DiffGraspSettings(bpy.types.PropertyGroup):
     lock_grasp: BoolProperty(name="Lock hands to the object", default=True,
                              description="Held hands move rigidly with the object (no sliding; the torso leans where the arm alone "
                                          "cannot reach); the fast sampler only")
+    hand: EnumProperty(name="Hand", items=[("AUTO", "Auto", "The model chooses, from where the object moves"),
+                                           ("LEFT", "Left", "Grasp with the left hand: the body stands with the object on its left"),
+                                           ("RIGHT", "Right", "Grasp with the right hand: the body stands with the object on its right")])
     seed: IntProperty(name="Seed", default=0, min=0)
     candidates: IntProperty(name="Candidates", default=1, min=1, max=16,
                             description="Generate several and keep the most plausible")
@@ -96,7 +99,7 @@ class DiffGraspSettings(bpy.types.PropertyGroup):
 
 def _settings_dict(op) -> dict:
     keys = ("frame_start", "frame_end", "body", "gender", "quality", "guide_gs", "guide_ho", "guide_feet", "lock_grasp",
-            "seed", "candidates", "replace")
+            "seed", "candidates", "replace", "hand")
     d = {k: getattr(op, k) for k in keys}
     d["betas"] = tuple(op.betas)
     return d
@@ -135,6 +138,9 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
     guide_ho: BoolProperty(name="Hand-object", default=True)
     guide_feet: BoolProperty(name="Feet", default=True)
     lock_grasp: BoolProperty(name="Lock hands to the object", default=True)
+    hand: EnumProperty(name="Hand", items=[("AUTO", "Auto", "The model chooses, from where the object moves"),
+                       ("LEFT", "Left", "Grasp with the left hand: the body stands with the object on its left"),
+                       ("RIGHT", "Right", "Grasp with the right hand: the body stands with the object on its right")])
     seed: IntProperty(name="Seed", default=0, min=0)
     candidates: IntProperty(name="Candidates", default=1, min=1, max=16)
     replace: BoolProperty(name="Replace previous", default=False)
@@ -248,7 +254,7 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
         else:
             self.frame_start, self.frame_end = s.frame_start, s.frame_end
         for k in ("body", "gender", "quality", "guide_gs", "guide_ho", "guide_feet", "lock_grasp", "seed", "candidates",
-                  "replace"):
+                  "replace", "hand"):
             setattr(self, k, getattr(s, k))
         self.betas = s.betas
         self.start_empty = s.start_empty.name if s.start_empty else ""
@@ -376,6 +382,7 @@ class DIFFGRASP_PT_panel(bpy.types.Panel):
         if s.shape == "CUSTOM":
             box.prop(s, "betas")
         lay.prop(s, "start_empty")
+        lay.prop(s, "hand")
         lay.prop(s, "quality")
         g = lay.column(heading="Guidance")
         g.prop(s, "guide_gs")

@@ -2,7 +2,7 @@
 """Headless batch generation.
 
   blender --background scene.blend --python blender_addon/batch.py -- --object Mug --out result.blend \\
-      [--render DIR --engine CYCLES --samples 16] [--seed 0 --candidates 1 --quality FAST]
+      [--render DIR --engine CYCLES --samples 16] [--seed 0 --candidates 1 --quality FAST --hand AUTO]
   python blender_addon/batch.py scene.blend --object Mug --out result.blend ...   (bpy as a module)
 
 Loads the scene (if not already loaded by blender), enables the DiffGrasp add-on (the installed
@@ -27,6 +27,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--candidates", type=int, default=1)
     ap.add_argument("--quality", choices=["FAST", "PAPER"], default="FAST")
+    ap.add_argument("--hand", choices=["AUTO", "LEFT", "RIGHT"], default="AUTO",
+                    help="the hand to grasp with (AUTO: the model chooses)")
     ap.add_argument("--no-lock", action="store_true", help="leave held hands as sampled (no grasp lock)")
     ap.add_argument("--start-empty", default="", help="an Empty pinning the body's start")
     ap.add_argument("--model", default="", help="model folder (default: the bundled model)")
@@ -78,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         res = bpy.ops.diffgrasp.generate_grasp(
             object_name=args.object, frame_start=args.frame_start, frame_end=args.frame_end, seed=args.seed,
-            candidates=args.candidates, quality=args.quality, lock_grasp=not args.no_lock,
+            candidates=args.candidates, quality=args.quality, lock_grasp=not args.no_lock, hand=args.hand,
             start_empty=args.start_empty, model=args.model, export_path=args.export_npz)
     except RuntimeError as e:  # the operator's ERROR report
         print(f"error: {str(e).strip().splitlines()[-1].removeprefix('Error: ')}", file=sys.stderr)

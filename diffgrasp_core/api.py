@@ -40,6 +40,10 @@ DEFAULT_BASELINES = REPO / "models" / "baselines"  # OMOMO, -V2, -V3 (one folder
 MAX_EXTENT, MIN_EXTENT = 2.0, 0.01  # m
 REACH = 1.0  # m: farthest horizontal pelvis-to-object distance a standing body can grasp
 STAND_OFF = 0.5  # m: pelvis-to-object distance at the first grasp (the training data's)
+# m: the object's offset from the body's midline where it first moves for a chosen hand: the
+# synthetic data grasp with the nearer hand beyond 6 cm (either within), objects within 22 cm
+HAND_SIDE = 0.14
+HANDS = ("auto", "left", "right")
 
 
 class RequestError(ValueError):
@@ -74,6 +78,8 @@ class GraspRequest:
     name: str = "object"  # for messages
     options: dict = field(default_factory=dict)  # further SamplerConfig fields (guide_* for guidance)
     method: str = "diffgrasp"  # or a baseline: omomo, omomo-v2, omomo-v3 (``model`` = its folder)
+    hand: str = "auto"  # "left" or "right": the body stands so that hand is the nearer one, candidates
+    # holding with it rank first; "auto": the model chooses (from where the object moves)
 
 
 @dataclass
@@ -239,10 +245,13 @@ def _moving_mask(R: np.ndarray, t: np.ndarray, tol_m: float = 1e-3, tol_rad: flo
     return (dp > tol_m) | (ang > tol_rad)
 
 
-def choose_placement(R: np.ndarray, t: np.ndarray, centroid: np.ndarray) -> tuple[float, float, float]:
+def choose_placement(R: np.ndarray, t: np.ndarray, centroid: np.ndarray, lateral: float = 0.0
+                     ) -> tuple[float, float, float]:
     """(x, y, heading) for the pelvis: STAND_OFF in front of the object where it first moves,
     facing it, from the heading (of 72) that keeps the rest of the path most reachable (within
-    0.6 m, at least 0.1 m in front) and, among those, most centred before the body."""
+    0.6 m, at least 0.1 m in front) and, among those, most centred before the body. ``lateral``
+    (m, + = the body's left) puts the object that far to one side of the body's midline where it
+    first moves: the side decides which hand the model grasps with (HAND_SIDE)."""
     c = np.einsum("tij,j->ti", R, centroid) + t
     step = np.r_[0, np.linalg.norm(np.diff(c, axis=0), axis=1)]
     moving = step > 1e-4
@@ -252,13 +261,14 @@ def choose_placement(R: np.ndarray, t: np.ndarray, centroid: np.ndarray) -> tupl
     best = None
     for th in np.linspace(-np.pi, np.pi, 72, endpoint=False):
         f = np.array([math.cos(th), math.sin(th)])
-        p = o - STAND_OFF * f
+        left = np.array([-f[1], f[0]])
+        p = o - STAND_OFF * f - lateral * left
         rel = path - p
         r = np.linalg.norm(rel, axis=1)
         fwd = rel @ f
-        side = rel @ np.array([-f[1], f[0]])  # lateral offset: ties go to the heading that keeps the path centred
+        side = rel @ left  # lateral offset: ties go to the heading that keeps the path centred (on its side)
         cost = float(np.sum(np.maximum(r - 0.6, 0) ** 2) + np.sum(np.maximum(0.1 - fwd, 0) ** 2)
-                     + 0.01 * np.mean(side ** 2))
+                     + 0.01 * np.mean((side - lateral) ** 2))
         if best is None or cost < best[0] - 1e-9:
             best = (cost, float(p[0]), float(p[1]), float(th))
     return best[1], best[2], best[3]
@@ -390,6 +400,9 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
     if not isinstance(req.samples, int) or not 1 <= req.samples <= 64:
         raise RequestError(f"samples must be an integer in 1..64, got {req.samples!r}")
     sampler_config(req)  # option errors before any work
+    hand = str(req.hand).lower()
+    if hand not in HANDS:
+        raise RequestError(f"unknown hand {req.hand!r}: use auto (the model chooses), left or right")
     frames, R, t = object_track(req)
     g = _object_geometry(req)
     moving = _moving_mask(R, t)
@@ -434,7 +447,8 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
             raise RequestError("start needs three numbers: x, y, heading (radians from +x)")
         x, y, heading = (float(v) for v in st)
     else:
-        x, y, heading = choose_placement(R15, tr15, centroid)
+        x, y, heading = choose_placement(R15, tr15, centroid,
+                                         lateral={"auto": 0.0, "left": HAND_SIDE, "right": -HAND_SIDE}[hand])
     c = np.einsum("tij,j->ti", R15, centroid) + tr15
     mv15 = _moving_mask(R15, tr15)
     dist = np.linalg.norm(c[:, :2] - [x, y], axis=1)
@@ -471,7 +485,14 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
     report(0.9, "ranking")
     t1 = time.perf_counter()
     scores = quick_scores(scene, res)
-    order = sorted(range(len(seeds)), key=lambda i: scores[i]["score"])
+    hand_note = None
+    order, missed = rank_candidates(scores, hand)
+    if missed:
+        how = (f"the start is pinned, so the body is not moved: pin it with the object on the body's {hand} "
+               "side, or try more candidates (samples)" if req.start is not None
+               else "try more candidates (samples) or another seed")
+        hand_note = (f"the {hand} hand was asked for, but no candidate of {len(seeds)} holds the object more "
+                     f"with it than with the other hand: {how}")
     timings["rank"] = time.perf_counter() - t1
     motions = []
     for rank, i in enumerate(order):
@@ -486,6 +507,8 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
     best = motions[0]
     best.metrics = motion_metrics(body, best, g, sdf, every=max(1, int(round(req.fps / FPS))))
     timings["metrics"] = time.perf_counter() - t1
+    if hand_note:
+        best.warnings.append(hand_note)
     sup = best.metrics.get("support_ratio", 1.0)
     if sup < 0.9:
         best.warnings.append(f"no hand holds the object in {100 * (1 - sup):.0f}% of the frames where it moves or is "
@@ -495,6 +518,18 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
     best.alternatives = motions[1:]
     report(1.0, "done")
     return best
+
+
+def rank_candidates(scores: list[dict], hand: str = "auto") -> tuple[list[int], bool]:
+    """Candidate indices best first by quick_scores' score; for hand "left"/"right", those that
+    hold more with that hand than with the other come first. Also says whether the best misses
+    the chosen hand (no candidate holds more with it)."""
+    if hand == "auto":
+        return sorted(range(len(scores)), key=lambda i: scores[i]["score"]), False
+    mine, other = ("held_left", "held_right") if hand == "left" else ("held_right", "held_left")
+    wrong = [sc[other] >= sc[mine] for sc in scores]
+    order = sorted(range(len(scores)), key=lambda i: (wrong[i], scores[i]["score"]))
+    return order, wrong[order[0]]
 
 
 def _to_request_frames(res, i, scene, t15, times, frames, fps, R, t, betas, gender, body, plan=None,

@@ -178,7 +178,7 @@ def _request_from_args(args):
         start=tuple(_parse_floats(args.start, "--start", 3)) if getattr(args, "start", None) else None,
         sampler=getattr(args, "sampler", "fast"), steps=getattr(args, "steps", None),
         guidance=not getattr(args, "no_guidance", False), samples=getattr(args, "samples", 1),
-        seed=getattr(args, "seed", 0), method=getattr(args, "method", "diffgrasp"),
+        seed=getattr(args, "seed", 0), method=getattr(args, "method", "diffgrasp"), hand=getattr(args, "hand", "auto"),
         options={"lock": False} if getattr(args, "no_lock", False) else {})
 
 
@@ -327,6 +327,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="leave held hands as sampled (by default they are locked to the object: no sliding; "
                          "the torso leans where the arm alone cannot reach)")
     ge.add_argument("--samples", type=int, default=1, help="candidates, ranked by plausibility (best -> OUT.npz)")
+    ge.add_argument("--hand", choices=["auto", "left", "right"], default="auto",
+                    help="the hand to grasp with: the body stands with the object on that side and candidates "
+                         "holding with it rank first (default auto: the model chooses)")
     ge.add_argument("--body-model", default=None, help="folder with your SMPL-X files (default: the free body)")
     ge.add_argument("--gender", default="neutral", help="neutral, male or female (with real SMPL-X files)")
     ge.add_argument("--betas", default=None, help="comma-separated shape coefficients (up to 10)")

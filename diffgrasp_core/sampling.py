@@ -377,8 +377,9 @@ class BaselineSampler(Sampler):
 # --- ranking candidates ---
 def quick_scores(scene: Scene, res: SampleResult) -> list[dict]:
     """Cheap plausibility per candidate at 15 Hz from the SDF grid (hand vertices, soles):
-    penetration p95 (mm), support ratio, in-grasp sliding (mm/s), floor depth (mm) and a score
-    (lower is better) used to rank candidates."""
+    penetration p95 (mm), support ratio, in-grasp sliding (mm/s), floor depth (mm), the share of
+    the frames to hold in which each hand holds (held_left, held_right) and a score (lower is
+    better) used to rank candidates."""
     body, C = scene.body, res.transl.shape[0]
     ids = torch.cat([body.vertex_set("left_hand"), body.vertex_set("right_hand"), body.vertex_set("soles")])
     nl, nr = len(body.vertex_set("left_hand")), len(body.vertex_set("right_hand"))
@@ -401,8 +402,10 @@ def quick_scores(scene: Scene, res: SampleResult) -> list[dict]:
         deepest = torch.stack([(-h.min(1).values).clamp_min(0) for h in hands], 1) * 1000
         near = torch.stack([h.min(1).values < 0.02 for h in hands], 1)
         pen = deepest[near] if near.any() else torch.zeros(1)
-        held = torch.stack([h.min(1).values < 0.015 for h in hands], 1).any(1)
+        held_h = torch.stack([h.min(1).values < 0.015 for h in hands], 1)  # (L, 2)
+        held = held_h.any(1)
         support = float(held[need].float().mean()) if need.any() else 1.0
+        share = held_h[need].float().mean(0).tolist() if need.any() else [0.0, 0.0]
         slide = []
         for h, (lo, hi) in enumerate(((0, nl), (nl, nl + nr))):
             loc = local[:, lo:hi]
@@ -415,7 +418,7 @@ def quick_scores(scene: Scene, res: SampleResult) -> list[dict]:
         p95 = float(torch.quantile(pen.float(), 0.95))
         score = p95 + 50.0 * (1 - support) + 0.05 * sliding + floor
         out.append({"penetration_p95_mm": p95, "support_ratio": support, "sliding_mm_s": sliding,
-                    "floor_mm": floor, "score": score})
+                    "floor_mm": floor, "held_left": share[0], "held_right": share[1], "score": score})
     return out
 
 

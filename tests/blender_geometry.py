@@ -1,9 +1,10 @@
 """Inside bpy (from tests/test_addon.py): python blender_geometry.py ZIP OUT_JSON [MODEL].
 
 Installs the extension, keyframes a mug-sized cylinder (rest on a table, lift, carry, put down) at
-30 fps, generates with the bundled model (or MODEL), and measures in Blender itself, per frame
+30 fps, generates with the bundled model (or MODEL) and the left hand chosen, and measures in Blender itself, per frame
 where the object moves or is lifted: the smallest distance from the evaluated character's hand
-vertices to the evaluated object surface, and the deepest hand vertex inside it."""
+vertices (each hand's and both) to the evaluated object surface, and the deepest hand vertex
+inside it."""
 import json
 import sys
 
@@ -31,10 +32,11 @@ for f, loc, yaw in keys:
     ob.rotation_euler = (0, 0, yaw)
     ob.keyframe_insert("location", frame=f)
     ob.keyframe_insert("rotation_euler", frame=f)
-res = bpy.ops.diffgrasp.generate_grasp(object_name="Cup", model=model, candidates=2)
+res = bpy.ops.diffgrasp.generate_grasp(object_name="Cup", model=model, candidates=2, hand="LEFT")
 rig = [o for o in bpy.data.objects if o.type == "ARMATURE"][0]
 body_ob = rig.children[0]
 body = core.api.get_body(None, "neutral")
+nl = len(body.vertex_set("left_hand"))
 hands = np.concatenate([body.vertex_set("left_hand").numpy(), body.vertex_set("right_hand").numpy()])
 rows = []
 prev = None
@@ -55,9 +57,9 @@ for f in range(1, 121):
     BM = np.array(be.matrix_world)
     be.to_mesh_clear()
     hv = co.reshape(-1, 3)[hands] @ BM[:3, :3].T + BM[:3, 3]
-    near, deep = 1e9, 0.0
+    near, deep = [1e9, 1e9], 0.0
     up = Vector((0.0, 0.0, 1.0))
-    for p in hv:
+    for i, p in enumerate(hv):
         loc, nrm, _, d = tree.find_nearest(Vector(p))
         if loc is None:
             continue
@@ -71,17 +73,19 @@ for f in range(1, 121):
                 hits += 1
                 origin = h[0] + up * 1e-6
             inside = hits % 2 == 1
-        near = min(near, 0.0 if inside else d)
+        near[i >= nl] = min(near[i >= nl], 0.0 if inside else d)
         if inside:
             deep = max(deep, d)
     pos = np.array(M.translation)
     moving = prev is not None and np.linalg.norm(pos - prev) > 1e-4
     lifted = pos[2] > 0.835 + 0.01
-    rows.append({"frame": f, "near": near, "deep": deep, "moving": bool(moving), "lifted": bool(lifted)})
+    rows.append({"frame": f, "near": min(near), "near_left": near[0], "near_right": near[1], "deep": deep, "moving": bool(moving), "lifted": bool(lifted)})
     prev = pos
 need = [r for r in rows if r["moving"] or r["lifted"]]
 out = {"result": sorted(res), "frames_needing_support": len(need),
        "held_share": float(np.mean([r["near"] < 0.015 for r in need])),
+       "left_share": float(np.mean([r["near_left"] < 0.015 for r in need])),
+       "right_share": float(np.mean([r["near_right"] < 0.015 for r in need])),
        "deepest_cm": float(max(r["deep"] for r in rows) * 100), "rows": rows}
 with open(out_json, "w") as fh:
     json.dump(out, fh)

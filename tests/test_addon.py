@@ -212,6 +212,12 @@ def test_bundled_model_holds_the_object_in_blender(bundled_geometry):
     assert bundled_geometry["held_share"] >= 0.9, bundled_geometry["held_share"]
 
 
+def test_bundled_model_grasps_with_the_chosen_hand_in_blender(bundled_geometry):
+    """The operator's Hand setting (LEFT here) reaches the core: the left hand holds."""
+    g = bundled_geometry
+    assert g["left_share"] >= 0.8 and g["right_share"] <= 0.2, (g["left_share"], g["right_share"])
+
+
 def test_bundled_model_never_sinks_more_than_1cm(bundled_geometry):
     """The deepest hand vertex inside the object over the whole clip (the model alone sank up to
     2.1 cm; the grasp lock's un-sinking brings it under 1 cm)."""

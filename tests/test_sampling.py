@@ -265,6 +265,55 @@ def test_choose_placement_faces_the_object():
     assert abs(math.remainder(math.atan2(d[1], d[0]) - h, 2 * math.pi)) < 1e-6
 
 
+@pytest.mark.parametrize("hand,sign", [("left", 1.0), ("right", -1.0)])
+def test_choose_placement_puts_the_object_on_the_chosen_hands_side(hand, sign):
+    R = np.tile(np.eye(3), (20, 1, 1))
+    t = np.array([[1.0, 2.0, 0.8 + (0.01 * max(0, i - 5))] for i in range(20)])
+    lat = sign * api.HAND_SIDE
+    x, y, h = api.choose_placement(R, t, np.zeros(3), lateral=lat)
+    d = np.array([1.0, 2.0]) - [x, y]
+    f, left = np.array([math.cos(h), math.sin(h)]), np.array([-math.sin(h), math.cos(h)])
+    assert abs(d @ f - api.STAND_OFF) < 1e-6 and abs(d @ left - lat) < 1e-6
+
+
+def test_rank_candidates_puts_the_chosen_hand_first():
+    sc = [{"score": 1.0, "held_left": 0.9, "held_right": 0.0}, {"score": 2.0, "held_left": 0.1, "held_right": 0.8},
+          {"score": 3.0, "held_left": 0.0, "held_right": 0.95}, {"score": 0.5, "held_left": 0.0, "held_right": 0.0}]
+    assert api.rank_candidates(sc) == ([3, 0, 1, 2], False)
+    assert api.rank_candidates(sc, "left") == ([0, 3, 1, 2], False)
+    assert api.rank_candidates(sc, "right") == ([1, 2, 3, 0], False)
+    assert api.rank_candidates(sc[:1] + sc[3:], "right") == ([1, 0], True)
+
+
+def test_hand_choice_ranks_and_warns(tiny_model, box):
+    with pytest.raises(RequestError, match="unknown hand"):
+        generate(request(tiny_model, box, hand="both"))
+    for hand in ("left", "right"):
+        m = generate(request(tiny_model, box, hand=hand, samples=3))
+        mine, other = ("held_left", "held_right") if hand == "left" else ("held_right", "held_left")
+        keys = [(sc[other] >= sc[mine], sc["score"]) for sc in [m.score] + [a.score for a in m.alternatives]]
+        assert keys == sorted(keys), keys  # holding with the chosen hand first, then by plausibility
+        warned = any(f"the {hand} hand was asked for" in w for w in m.warnings)
+        assert warned == keys[0][0], (hand, keys, m.warnings)  # it says so when no candidate holds with it
+        assert not any("was asked for" in w for a in m.alternatives for w in a.warnings)
+
+
+BUNDLED = REPO / "models" / "diffgrasp_small" / "config.json"
+
+
+@pytest.mark.skipif(not BUNDLED.is_file(), reason="no bundled model")
+def test_bundled_model_grasps_with_the_chosen_hand():
+    """The example mug, lifted to the mouth: the chosen hand holds it (the body stands with the
+    mug on that side)."""
+    mot = api.read_motion_json(REPO / "examples" / "mug" / "MOTION.json")
+    for hand, h in (("left", 0), ("right", 1)):
+        m = generate(GraspRequest(fps=mot["fps"], keyframes=mot.get("keyframes"), matrices=mot.get("matrices"),
+                                  first_frame=int(mot.get("first_frame", 0)),
+                                  mesh_path=str(REPO / "examples" / "mug" / "mug.ply"), hand=hand))
+        c = m.contact.mean(0)
+        assert c[h] >= 0.8 and c[1 - h] <= 0.1, (hand, c)
+
+
 # --- CLI ---
 def _cli(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "diffgrasp_core", *args], capture_output=True, text=True, cwd=cwd)
@@ -277,8 +326,9 @@ def test_cli_generate_and_evaluate(tiny_model, box, tmp_path):
     (tmp_path / "motion.json").write_text(json.dumps({"fps": 30, "keyframes": lift_keys(30.0, 2.5)}))
     out = tmp_path / "res" / "out.npz"
     r = _cli("generate", "--object", str(tmp_path / "box.obj"), "--motion", str(tmp_path / "motion.json"),
-             "--out", str(out), "--model", str(tiny_model), "--samples", "2", "--steps", "10", "--quiet")
+             "--out", str(out), "--model", str(tiny_model), "--samples", "2", "--steps", "10", "--quiet", "--hand", "left")
     assert r.returncode == 0, r.stderr
+    assert "the left hand was asked for" in r.stderr  # the untrained model holds with neither: it says so
     assert out.is_file() and (tmp_path / "res" / "out_1.npz").is_file()
     with np.load(out) as z:
         assert z["poses"].shape == (76, 165) and z["trans"].shape == (76, 3) and float(z["mocap_frame_rate"]) == 30
