@@ -26,6 +26,7 @@ PLAUS_HEAD = ("pen. mean (mm)", "pen. p95 (mm)", "support", "sliding (mm/s)", "f
 def methods(model, paper_clips, ablations=(), baselines=None):
     rows = {
         "DiffGrasp, guidance (fast, default)": lambda d, s, n: evaluate(d, s, model=model, n_clips=n),
+        "DiffGrasp, guidance, 4 candidates (fast)": lambda d, s, n: evaluate(d, s, model=model, n_clips=n, samples=4),
         "DiffGrasp, guidance, no grasp lock (fast)": lambda d, s, n: evaluate(d, s, model=model, n_clips=n,
                                                                                options={"lock": False}),
         "DiffGrasp, no guidance (fast)": lambda d, s, n: evaluate(d, s, model=model, n_clips=n, guidance=False),

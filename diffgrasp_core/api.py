@@ -44,6 +44,7 @@ STAND_OFF = 0.5  # m: pelvis-to-object distance at the first grasp (the training
 # synthetic data grasp with the nearer hand beyond 6 cm (either within), objects within 22 cm
 HAND_SIDE = 0.14
 HANDS = ("auto", "left", "right")
+OTHER_HAND_SHARE = 0.2  # a chosen hand's candidate may touch with the other hand in at most this share of frames
 
 
 class RequestError(ValueError):
@@ -491,8 +492,9 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
         how = (f"the start is pinned, so the body is not moved: pin it with the object on the body's {hand} "
                "side, or try more candidates (samples)" if req.start is not None
                else "try more candidates (samples) or another seed")
-        hand_note = (f"the {hand} hand was asked for, but no candidate of {len(seeds)} holds the object more "
-                     f"with it than with the other hand: {how}")
+        hand_note = (f"the {hand} hand was asked for, but no candidate of {len(seeds)} holds the object with it "
+                     f"alone (the other hand also holds in more than {OTHER_HAND_SHARE:.0%} of the frames, or "
+                     f"instead): {how}")
     timings["rank"] = time.perf_counter() - t1
     motions = []
     for rank, i in enumerate(order):
@@ -522,12 +524,12 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
 
 def rank_candidates(scores: list[dict], hand: str = "auto") -> tuple[list[int], bool]:
     """Candidate indices best first by quick_scores' score; for hand "left"/"right", those that
-    hold more with that hand than with the other come first. Also says whether the best misses
-    the chosen hand (no candidate holds more with it)."""
+    hold with that hand (more than with the other, which holds in at most OTHER_HAND_SHARE of the
+    frames to hold: no hand-over) come first. Also says whether the best misses the choice."""
     if hand == "auto":
         return sorted(range(len(scores)), key=lambda i: scores[i]["score"]), False
     mine, other = ("held_left", "held_right") if hand == "left" else ("held_right", "held_left")
-    wrong = [sc[other] >= sc[mine] for sc in scores]
+    wrong = [not (sc[mine] > sc[other] and sc[other] <= OTHER_HAND_SHARE) for sc in scores]
     order = sorted(range(len(scores)), key=lambda i: (wrong[i], scores[i]["score"]))
     return order, wrong[order[0]]
 

@@ -278,11 +278,12 @@ def test_choose_placement_puts_the_object_on_the_chosen_hands_side(hand, sign):
 
 def test_rank_candidates_puts_the_chosen_hand_first():
     sc = [{"score": 1.0, "held_left": 0.9, "held_right": 0.0}, {"score": 2.0, "held_left": 0.1, "held_right": 0.8},
-          {"score": 3.0, "held_left": 0.0, "held_right": 0.95}, {"score": 0.5, "held_left": 0.0, "held_right": 0.0}]
-    assert api.rank_candidates(sc) == ([3, 0, 1, 2], False)
-    assert api.rank_candidates(sc, "left") == ([0, 3, 1, 2], False)
-    assert api.rank_candidates(sc, "right") == ([1, 2, 3, 0], False)
-    assert api.rank_candidates(sc[:1] + sc[3:], "right") == ([1, 0], True)
+          {"score": 3.0, "held_left": 0.0, "held_right": 0.95}, {"score": 0.5, "held_left": 0.0, "held_right": 0.0},
+          {"score": 0.1, "held_left": 0.4, "held_right": 0.6}]  # a hand-over: neither hand alone
+    assert api.rank_candidates(sc) == ([4, 3, 0, 1, 2], False)
+    assert api.rank_candidates(sc, "left") == ([0, 4, 3, 1, 2], False)
+    assert api.rank_candidates(sc, "right") == ([1, 2, 4, 3, 0], False)
+    assert api.rank_candidates(sc[:1] + sc[3:], "right") == ([2, 1, 0], True)
 
 
 def test_hand_choice_ranks_and_warns(tiny_model, box):
@@ -291,7 +292,8 @@ def test_hand_choice_ranks_and_warns(tiny_model, box):
     for hand in ("left", "right"):
         m = generate(request(tiny_model, box, hand=hand, samples=3))
         mine, other = ("held_left", "held_right") if hand == "left" else ("held_right", "held_left")
-        keys = [(sc[other] >= sc[mine], sc["score"]) for sc in [m.score] + [a.score for a in m.alternatives]]
+        keys = [(not (sc[mine] > sc[other] and sc[other] <= api.OTHER_HAND_SHARE), sc["score"])
+                for sc in [m.score] + [a.score for a in m.alternatives]]
         assert keys == sorted(keys), keys  # holding with the chosen hand first, then by plausibility
         warned = any(f"the {hand} hand was asked for" in w for w in m.warnings)
         assert warned == keys[0][0], (hand, keys, m.warnings)  # it says so when no candidate holds with it
