@@ -87,11 +87,12 @@ class DiffGraspSettings(bpy.types.PropertyGroup):
                              description="Held hands move rigidly with the object (no sliding; the torso leans where the arm alone "
                                          "cannot reach); the fast sampler only")
     hand: EnumProperty(name="Hand", items=[("AUTO", "Auto", "The model chooses, from where the object moves"),
-                                           ("LEFT", "Left", "Grasp with the left hand: the body stands with the object on its left"),
-                                           ("RIGHT", "Right", "Grasp with the right hand: the body stands with the object on its right")])
+                                           ("LEFT", "Left", "Grasp with the left hand: the body stands with the object on its left (without a Start Empty)"),
+                                           ("RIGHT", "Right", "Grasp with the right hand: the body stands with the object on its right (without a Start Empty)")])
     seed: IntProperty(name="Seed", default=0, min=0)
     candidates: IntProperty(name="Candidates", default=1, min=1, max=16,
-                            description="Generate several and keep the most plausible")
+                            description="Generate several and keep the most plausible (4: fewer dropped grasps, "
+                                        "less penetration and sliding, about 3x the time)")
     replace: BoolProperty(name="Replace previous", default=False,
                           description="Replace the previously generated character instead of adding one")
     last_metrics: StringProperty(default="")
@@ -139,8 +140,8 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
     guide_feet: BoolProperty(name="Feet", default=True)
     lock_grasp: BoolProperty(name="Lock hands to the object", default=True)
     hand: EnumProperty(name="Hand", items=[("AUTO", "Auto", "The model chooses, from where the object moves"),
-                       ("LEFT", "Left", "Grasp with the left hand: the body stands with the object on its left"),
-                       ("RIGHT", "Right", "Grasp with the right hand: the body stands with the object on its right")])
+                       ("LEFT", "Left", "Grasp with the left hand: the body stands with the object on its left (without a Start Empty)"),
+                       ("RIGHT", "Right", "Grasp with the right hand: the body stands with the object on its right (without a Start Empty)")])
     seed: IntProperty(name="Seed", default=0, min=0)
     candidates: IntProperty(name="Candidates", default=1, min=1, max=16)
     replace: BoolProperty(name="Replace previous", default=False)

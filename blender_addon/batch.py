@@ -27,7 +27,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--candidates", type=int, default=1)
     ap.add_argument("--quality", choices=["FAST", "PAPER"], default="FAST")
-    ap.add_argument("--hand", choices=["AUTO", "LEFT", "RIGHT"], default="AUTO",
+    ap.add_argument("--hand", type=str.upper, choices=["AUTO", "LEFT", "RIGHT"], default="AUTO",
                     help="the hand to grasp with (AUTO: the model chooses)")
     ap.add_argument("--no-lock", action="store_true", help="leave held hands as sampled (no grasp lock)")
     ap.add_argument("--start-empty", default="", help="an Empty pinning the body's start")

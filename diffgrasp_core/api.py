@@ -493,8 +493,8 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
                "side, or try more candidates (samples)" if req.start is not None
                else "try more candidates (samples) or another seed")
         hand_note = (f"the {hand} hand was asked for, but no candidate of {len(seeds)} holds the object with it "
-                     f"alone (the other hand also holds in more than {OTHER_HAND_SHARE:.0%} of the frames, or "
-                     f"instead): {how}")
+                     f"alone in most of the frames where it moves or is lifted (it holds too little, or the other "
+                     f"hand also holds in more than {OTHER_HAND_SHARE:.0%} of them): {how}")
     timings["rank"] = time.perf_counter() - t1
     motions = []
     for rank, i in enumerate(order):
@@ -524,12 +524,22 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
 
 def rank_candidates(scores: list[dict], hand: str = "auto") -> tuple[list[int], bool]:
     """Candidate indices best first by quick_scores' score; for hand "left"/"right", those that
-    hold with that hand (more than with the other, which holds in at most OTHER_HAND_SHARE of the
-    frames to hold: no hand-over) come first. Also says whether the best misses the choice."""
+    hold with that hand alone come first (in at least half of the frames to hold, the other hand
+    in at most OTHER_HAND_SHARE of them: no hand-over). Also says whether the best misses the
+    choice. A candidate without frames to hold (shares None) follows any choice."""
+    hand = str(hand).lower()
+    if hand not in HANDS:
+        raise ValueError(f"unknown hand {hand!r}: use one of {', '.join(HANDS)}")
     if hand == "auto":
         return sorted(range(len(scores)), key=lambda i: scores[i]["score"]), False
     mine, other = ("held_left", "held_right") if hand == "left" else ("held_right", "held_left")
-    wrong = [not (sc[mine] > sc[other] and sc[other] <= OTHER_HAND_SHARE) for sc in scores]
+
+    def follows(sc):
+        if sc[mine] is None:
+            return True
+        return sc[mine] >= 0.5 and sc[mine] > sc[other] and sc[other] <= OTHER_HAND_SHARE
+
+    wrong = [not follows(sc) for sc in scores]
     order = sorted(range(len(scores)), key=lambda i: (wrong[i], scores[i]["score"]))
     return order, wrong[order[0]]
 

@@ -327,7 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="leave held hands as sampled (by default they are locked to the object: no sliding; "
                          "the torso leans where the arm alone cannot reach)")
     ge.add_argument("--samples", type=int, default=1, help="candidates, ranked by plausibility (best -> OUT.npz)")
-    ge.add_argument("--hand", choices=["auto", "left", "right"], default="auto",
+    ge.add_argument("--hand", type=str.lower, choices=["auto", "left", "right"], default="auto",
                     help="the hand to grasp with: the body stands with the object on that side and candidates "
                          "holding with it rank first (default auto: the model chooses)")
     ge.add_argument("--body-model", default=None, help="folder with your SMPL-X files (default: the free body)")

@@ -378,7 +378,7 @@ class BaselineSampler(Sampler):
 def quick_scores(scene: Scene, res: SampleResult) -> list[dict]:
     """Cheap plausibility per candidate at 15 Hz from the SDF grid (hand vertices, soles):
     penetration p95 (mm), support ratio, in-grasp sliding (mm/s), floor depth (mm), the share of
-    the frames to hold in which each hand holds (held_left, held_right) and a score (lower is
+    the frames to hold in which each hand holds (held_left, held_right; None without such frames) and a score (lower is
     better) used to rank candidates."""
     body, C = scene.body, res.transl.shape[0]
     ids = torch.cat([body.vertex_set("left_hand"), body.vertex_set("right_hand"), body.vertex_set("soles")])
@@ -405,7 +405,7 @@ def quick_scores(scene: Scene, res: SampleResult) -> list[dict]:
         held_h = torch.stack([h.min(1).values < 0.015 for h in hands], 1)  # (L, 2)
         held = held_h.any(1)
         support = float(held[need].float().mean()) if need.any() else 1.0
-        share = held_h[need].float().mean(0).tolist() if need.any() else [0.0, 0.0]
+        share = held_h[need].float().mean(0).tolist() if need.any() else [None, None]  # nothing to hold
         slide = []
         for h, (lo, hi) in enumerate(((0, nl), (nl, nl + nr))):
             loc = local[:, lo:hi]

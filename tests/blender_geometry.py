@@ -1,10 +1,10 @@
 """Inside bpy (from tests/test_addon.py): python blender_geometry.py ZIP OUT_JSON [MODEL].
 
 Installs the extension, keyframes a mug-sized cylinder (rest on a table, lift, carry, put down) at
-30 fps, generates with the bundled model (or MODEL) and the left hand chosen, and measures in Blender itself, per frame
+30 fps, generates with the bundled model (or MODEL), and measures in Blender itself, per frame
 where the object moves or is lifted: the smallest distance from the evaluated character's hand
 vertices (each hand's and both) to the evaluated object surface, and the deepest hand vertex
-inside it."""
+inside it. Then again with the left hand chosen, replacing the first character."""
 import json
 import sys
 
@@ -32,61 +32,77 @@ for f, loc, yaw in keys:
     ob.rotation_euler = (0, 0, yaw)
     ob.keyframe_insert("location", frame=f)
     ob.keyframe_insert("rotation_euler", frame=f)
-res = bpy.ops.diffgrasp.generate_grasp(object_name="Cup", model=model, candidates=2, hand="LEFT")
-rig = [o for o in bpy.data.objects if o.type == "ARMATURE"][0]
-body_ob = rig.children[0]
+res = bpy.ops.diffgrasp.generate_grasp(object_name="Cup", model=model, candidates=2)
 body = core.api.get_body(None, "neutral")
 nl = len(body.vertex_set("left_hand"))
 hands = np.concatenate([body.vertex_set("left_hand").numpy(), body.vertex_set("right_hand").numpy()])
-rows = []
-prev = None
-for f in range(1, 121):
-    s.frame_set(f)
-    dg = bpy.context.evaluated_depsgraph_get()
-    oe = ob.evaluated_get(dg)
-    me = oe.to_mesh()
-    M = oe.matrix_world.copy()
-    verts = [M @ v.co for v in me.vertices]
-    polys = [tuple(p.vertices) for p in me.polygons]
-    oe.to_mesh_clear()
-    tree = BVHTree.FromPolygons(verts, polys)
-    be = body_ob.evaluated_get(dg)
-    bm = be.to_mesh()
-    co = np.zeros(len(bm.vertices) * 3)
-    bm.vertices.foreach_get("co", co)
-    BM = np.array(be.matrix_world)
-    be.to_mesh_clear()
-    hv = co.reshape(-1, 3)[hands] @ BM[:3, :3].T + BM[:3, 3]
-    near, deep = [1e9, 1e9], 0.0
-    up = Vector((0.0, 0.0, 1.0))
-    for i, p in enumerate(hv):
-        loc, nrm, _, d = tree.find_nearest(Vector(p))
-        if loc is None:
-            continue
-        inside = False
-        if d < 0.05:  # inside test by ray parity (a face normal misleads near edges); farther is outside here
-            origin, hits = Vector(p), 0
-            while hits < 16:
-                h = tree.ray_cast(origin, up)
-                if h[0] is None:
-                    break
-                hits += 1
-                origin = h[0] + up * 1e-6
-            inside = hits % 2 == 1
-        near[i >= nl] = min(near[i >= nl], 0.0 if inside else d)
-        if inside:
-            deep = max(deep, d)
-    pos = np.array(M.translation)
-    moving = prev is not None and np.linalg.norm(pos - prev) > 1e-4
-    lifted = pos[2] > 0.835 + 0.01
-    rows.append({"frame": f, "near": min(near), "near_left": near[0], "near_right": near[1], "deep": deep, "moving": bool(moving), "lifted": bool(lifted)})
-    prev = pos
-need = [r for r in rows if r["moving"] or r["lifted"]]
-out = {"result": sorted(res), "frames_needing_support": len(need),
-       "held_share": float(np.mean([r["near"] < 0.015 for r in need])),
-       "left_share": float(np.mean([r["near_left"] < 0.015 for r in need])),
-       "right_share": float(np.mean([r["near_right"] < 0.015 for r in need])),
-       "deepest_cm": float(max(r["deep"] for r in rows) * 100), "rows": rows}
+
+
+def measure(rig):
+    body_ob = rig.children[0]
+    rows = []
+    prev = None
+    for f in range(1, 121):
+        s.frame_set(f)
+        dg = bpy.context.evaluated_depsgraph_get()
+        oe = ob.evaluated_get(dg)
+        me = oe.to_mesh()
+        M = oe.matrix_world.copy()
+        verts = [M @ v.co for v in me.vertices]
+        polys = [tuple(p.vertices) for p in me.polygons]
+        oe.to_mesh_clear()
+        tree = BVHTree.FromPolygons(verts, polys)
+        be = body_ob.evaluated_get(dg)
+        bm = be.to_mesh()
+        co = np.zeros(len(bm.vertices) * 3)
+        bm.vertices.foreach_get("co", co)
+        BM = np.array(be.matrix_world)
+        be.to_mesh_clear()
+        hv = co.reshape(-1, 3)[hands] @ BM[:3, :3].T + BM[:3, 3]
+        near, deep = [1e9, 1e9], 0.0
+        up = Vector((0.0, 0.0, 1.0))
+        for i, p in enumerate(hv):
+            loc, nrm, _, d = tree.find_nearest(Vector(p))
+            if loc is None:
+                continue
+            inside = False
+            if d < 0.05:  # inside test by ray parity (a face normal misleads near edges); farther is outside here
+                origin, hits = Vector(p), 0
+                while hits < 16:
+                    h = tree.ray_cast(origin, up)
+                    if h[0] is None:
+                        break
+                    hits += 1
+                    origin = h[0] + up * 1e-6
+                inside = hits % 2 == 1
+            near[i >= nl] = min(near[i >= nl], 0.0 if inside else d)
+            if inside:
+                deep = max(deep, d)
+        pos = np.array(M.translation)
+        moving = prev is not None and np.linalg.norm(pos - prev) > 1e-4
+        lifted = pos[2] > 0.835 + 0.01
+        rows.append({"frame": f, "near": min(near), "near_left": near[0], "near_right": near[1], "deep": deep, "moving": bool(moving), "lifted": bool(lifted)})
+        prev = pos
+    return rows
+
+
+def summary(rows):
+    need = [r for r in rows if r["moving"] or r["lifted"]]
+    return {"frames_needing_support": len(need),
+            "held_share": float(np.mean([r["near"] < 0.015 for r in need])),
+            "left_share": float(np.mean([r["near_left"] < 0.015 for r in need])),
+            "right_share": float(np.mean([r["near_right"] < 0.015 for r in need])),
+            "deepest_cm": float(max(r["deep"] for r in rows) * 100)}
+
+
+rig = [o for o in bpy.data.objects if o.type == "ARMATURE"][0]
+rows = measure(rig)
+out = {"result": sorted(res), **summary(rows), "rows": rows}
+# the left hand chosen, the previous character replaced (bpy as a module runs operators' execute
+# only, even with INVOKE_DEFAULT: the panel's invoke, which copies the scene's settings, is not run)
+res2 = bpy.ops.diffgrasp.generate_grasp(object_name="Cup", model=model, candidates=2, hand="LEFT", replace=True)
+rigs = [o for o in bpy.data.objects if o.type == "ARMATURE"]
+out["left"] = {"result": sorted(res2), "rigs": len(rigs), **summary(measure(rigs[0]))}
 with open(out_json, "w") as fh:
     json.dump(out, fh)
-print("DONE", out["held_share"], out["deepest_cm"])
+print("DONE", out["held_share"], out["deepest_cm"], out["left"])

@@ -106,7 +106,8 @@ def test_batch_script_end_to_end(tiny_model, tmp_path):
     out, frames = tmp_path / "result.blend", tmp_path / "frames"
     r = subprocess.run([sys.executable, str(REPO / "blender_addon" / "batch.py"), str(scene), "--object", "Mug",
                         "--out", str(out), "--render", str(frames), "--samples", "4", "--every", "100",
-                        "--model", str(tiny_model)], env=env, capture_output=True, text=True, timeout=600)
+                        "--model", str(tiny_model), "--hand", "left"], env=env, capture_output=True, text=True,
+                       timeout=600)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     assert out.is_file() and scene.read_bytes() == before  # the input is never overwritten
     pngs = sorted(frames.glob("*.png"))
@@ -213,9 +214,12 @@ def test_bundled_model_holds_the_object_in_blender(bundled_geometry):
 
 
 def test_bundled_model_grasps_with_the_chosen_hand_in_blender(bundled_geometry):
-    """The operator's Hand setting (LEFT here) reaches the core: the left hand holds."""
-    g = bundled_geometry
-    assert g["left_share"] >= 0.8 and g["right_share"] <= 0.2, (g["left_share"], g["right_share"])
+    """The operator's Hand setting (LEFT) reaches the core: the left hand holds (the first, Auto
+    run held mostly with the right), and the character replaced the first one."""
+    g = bundled_geometry["left"]
+    assert g["result"] == ["FINISHED"] and g["rigs"] == 1, str(g)
+    assert g["held_share"] >= 0.9 and g["deepest_cm"] <= 1.0, g
+    assert g["left_share"] >= 0.8 and g["right_share"] <= 0.2, g
 
 
 def test_bundled_model_never_sinks_more_than_1cm(bundled_geometry):

@@ -267,13 +267,21 @@ def test_choose_placement_faces_the_object():
 
 @pytest.mark.parametrize("hand,sign", [("left", 1.0), ("right", -1.0)])
 def test_choose_placement_puts_the_object_on_the_chosen_hands_side(hand, sign):
-    R = np.tile(np.eye(3), (20, 1, 1))
-    t = np.array([[1.0, 2.0, 0.8 + (0.01 * max(0, i - 5))] for i in range(20)])
-    lat = sign * api.HAND_SIDE
-    x, y, h = api.choose_placement(R, t, np.zeros(3), lateral=lat)
-    d = np.array([1.0, 2.0]) - [x, y]
-    f, left = np.array([math.cos(h), math.sin(h)]), np.array([-math.sin(h), math.cos(h)])
-    assert abs(d @ f - api.STAND_OFF) < 1e-6 and abs(d @ left - lat) < 1e-6
+    """In the model's canonical frame (the body facing -y, its left +x, as synth.choose_hand
+    reads it) the object starts beyond the data's 6 cm ambiguity on the chosen side, also for a
+    path that moves sideways (where the heading matters)."""
+    from diffgrasp_core.representation import CanonicalFrame
+
+    R = np.tile(np.eye(3), (30, 1, 1))
+    for t in (np.array([[1.0, 2.0, 0.8 + (0.01 * max(0, i - 5))] for i in range(30)]),
+              np.array([[1.0 + 0.012 * max(0, i - 5), 2.0 - 0.008 * max(0, i - 5), 0.8] for i in range(30)])):
+        x, y, h = api.choose_placement(R, t, np.zeros(3), lateral=sign * api.HAND_SIDE)
+        p = CanonicalFrame.placement(x, y, h).points(torch.as_tensor(t, dtype=torch.float32)).numpy()
+        assert sign * p[0, 0] > 0.06 and abs(abs(p[0, 0]) - api.HAND_SIDE) < 1e-4, (hand, p[0])
+        assert abs(p[0, 1] + api.STAND_OFF) < 1e-4  # in front (-y), at the stand-off
+        x0, y0, h0 = api.choose_placement(R, t, np.zeros(3))
+        p0 = CanonicalFrame.placement(x0, y0, h0).points(torch.as_tensor(t, dtype=torch.float32)).numpy()
+        assert abs(p0[0, 0]) < 1e-4  # auto: centred
 
 
 def test_rank_candidates_puts_the_chosen_hand_first():
@@ -284,6 +292,12 @@ def test_rank_candidates_puts_the_chosen_hand_first():
     assert api.rank_candidates(sc, "left") == ([0, 4, 3, 1, 2], False)
     assert api.rank_candidates(sc, "right") == ([1, 2, 4, 3, 0], False)
     assert api.rank_candidates(sc[:1] + sc[3:], "right") == ([2, 1, 0], True)
+    barely = {"score": 0.05, "held_left": 0.05, "held_right": 0.0}  # drops it 95% of the time: not a left grasp
+    assert api.rank_candidates(sc + [barely], "LEFT") == ([0, 5, 4, 3, 1, 2], False)
+    still = {"score": 9.0, "held_left": None, "held_right": None}  # nothing to hold: follows any choice
+    assert api.rank_candidates(sc[3:] + [still], "left") == ([2, 1, 0], False)
+    with pytest.raises(ValueError, match="unknown hand"):
+        api.rank_candidates(sc, "both")
 
 
 def test_hand_choice_ranks_and_warns(tiny_model, box):
@@ -292,7 +306,7 @@ def test_hand_choice_ranks_and_warns(tiny_model, box):
     for hand in ("left", "right"):
         m = generate(request(tiny_model, box, hand=hand, samples=3))
         mine, other = ("held_left", "held_right") if hand == "left" else ("held_right", "held_left")
-        keys = [(not (sc[mine] > sc[other] and sc[other] <= api.OTHER_HAND_SHARE), sc["score"])
+        keys = [(not (sc[mine] >= 0.5 and sc[mine] > sc[other] and sc[other] <= api.OTHER_HAND_SHARE), sc["score"])
                 for sc in [m.score] + [a.score for a in m.alternatives]]
         assert keys == sorted(keys), keys  # holding with the chosen hand first, then by plausibility
         warned = any(f"the {hand} hand was asked for" in w for w in m.warnings)
@@ -317,6 +331,15 @@ def test_bundled_model_grasps_with_the_chosen_hand():
 
 
 # --- CLI ---
+def test_cli_hand_reaches_the_request(tmp_path):
+    from diffgrasp_core.cli import _request_from_args, build_parser
+
+    (tmp_path / "m.json").write_text(json.dumps({"fps": 30, "keyframes": lift_keys(30.0, 2.5)}))
+    base = ["generate", "--object", "o.obj", "--motion", str(tmp_path / "m.json"), "--out", "o.npz"]
+    assert _request_from_args(build_parser().parse_args(base)).hand == "auto"
+    assert _request_from_args(build_parser().parse_args(base + ["--hand", "Left"])).hand == "left"
+
+
 def _cli(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "diffgrasp_core", *args], capture_output=True, text=True, cwd=cwd)
 
@@ -330,7 +353,6 @@ def test_cli_generate_and_evaluate(tiny_model, box, tmp_path):
     r = _cli("generate", "--object", str(tmp_path / "box.obj"), "--motion", str(tmp_path / "motion.json"),
              "--out", str(out), "--model", str(tiny_model), "--samples", "2", "--steps", "10", "--quiet", "--hand", "left")
     assert r.returncode == 0, r.stderr
-    assert "the left hand was asked for" in r.stderr  # the untrained model holds with neither: it says so
     assert out.is_file() and (tmp_path / "res" / "out_1.npz").is_file()
     with np.load(out) as z:
         assert z["poses"].shape == (76, 165) and z["trans"].shape == (76, 3) and float(z["mocap_frame_rate"]) == 30
