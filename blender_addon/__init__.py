@@ -60,6 +60,13 @@ def _apply_shape(self, context):
         self.betas = SHAPES[self.shape]
 
 
+HAND_ITEMS = [("AUTO", "Auto", "The model chooses, from where the object moves"),
+              ("LEFT", "Left", "Grasp with the left hand: the body stands with the object on its left "
+                               "(without a Start Empty)"),
+              ("RIGHT", "Right", "Grasp with the right hand: the body stands with the object on its right "
+                                 "(without a Start Empty)")]
+
+
 class DiffGraspSettings(bpy.types.PropertyGroup):
     target: PointerProperty(name="Object", type=bpy.types.Object,
                             description="The animated object to grasp (default: the active object)")
@@ -86,9 +93,7 @@ class DiffGraspSettings(bpy.types.PropertyGroup):
     lock_grasp: BoolProperty(name="Lock hands to the object", default=True,
                              description="Held hands move rigidly with the object (no sliding; the torso leans where the arm alone "
                                          "cannot reach); the fast sampler only")
-    hand: EnumProperty(name="Hand", items=[("AUTO", "Auto", "The model chooses, from where the object moves"),
-                                           ("LEFT", "Left", "Grasp with the left hand: the body stands with the object on its left (without a Start Empty)"),
-                                           ("RIGHT", "Right", "Grasp with the right hand: the body stands with the object on its right (without a Start Empty)")])
+    hand: EnumProperty(name="Hand", items=HAND_ITEMS)
     seed: IntProperty(name="Seed", default=0, min=0)
     candidates: IntProperty(name="Candidates", default=1, min=1, max=16,
                             description="Generate several and keep the most plausible (4: fewer dropped grasps, "
@@ -139,9 +144,7 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
     guide_ho: BoolProperty(name="Hand-object", default=True)
     guide_feet: BoolProperty(name="Feet", default=True)
     lock_grasp: BoolProperty(name="Lock hands to the object", default=True)
-    hand: EnumProperty(name="Hand", items=[("AUTO", "Auto", "The model chooses, from where the object moves"),
-                       ("LEFT", "Left", "Grasp with the left hand: the body stands with the object on its left (without a Start Empty)"),
-                       ("RIGHT", "Right", "Grasp with the right hand: the body stands with the object on its right (without a Start Empty)")])
+    hand: EnumProperty(name="Hand", items=HAND_ITEMS)
     seed: IntProperty(name="Seed", default=0, min=0)
     candidates: IntProperty(name="Candidates", default=1, min=1, max=16)
     replace: BoolProperty(name="Replace previous", default=False)

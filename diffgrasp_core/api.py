@@ -401,9 +401,7 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
     if not isinstance(req.samples, int) or not 1 <= req.samples <= 64:
         raise RequestError(f"samples must be an integer in 1..64, got {req.samples!r}")
     sampler_config(req)  # option errors before any work
-    hand = str(req.hand).lower()
-    if hand not in HANDS:
-        raise RequestError(f"unknown hand {req.hand!r}: use auto (the model chooses), left or right")
+    hand = _hand(req.hand)
     frames, R, t = object_track(req)
     g = _object_geometry(req)
     moving = _moving_mask(R, t)
@@ -486,15 +484,7 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
     report(0.9, "ranking")
     t1 = time.perf_counter()
     scores = quick_scores(scene, res)
-    hand_note = None
     order, missed = rank_candidates(scores, hand)
-    if missed:
-        how = (f"the start is pinned, so the body is not moved: pin it with the object on the body's {hand} "
-               "side, or try more candidates (samples)" if req.start is not None
-               else "try more candidates (samples) or another seed")
-        hand_note = (f"the {hand} hand was asked for, but no candidate of {len(seeds)} holds the object with it "
-                     f"alone in most of the frames where it moves or is lifted (it holds too little, or the other "
-                     f"hand also holds in more than {OTHER_HAND_SHARE:.0%} of them): {how}")
     timings["rank"] = time.perf_counter() - t1
     motions = []
     for rank, i in enumerate(order):
@@ -509,8 +499,13 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
     best = motions[0]
     best.metrics = motion_metrics(body, best, g, sdf, every=max(1, int(round(req.fps / FPS))))
     timings["metrics"] = time.perf_counter() - t1
-    if hand_note:
-        best.warnings.append(hand_note)
+    if missed:
+        how = (f"the start is pinned, so the body is not moved: pin it with the object on the body's {hand} "
+               "side, or try more candidates (samples)" if req.start is not None
+               else "try more candidates (samples) or another seed")
+        best.warnings.append(f"the {hand} hand was asked for, but no candidate of {len(seeds)} holds the object with "
+                             f"it alone in most of the frames where it moves or is lifted (it holds too little, or "
+                             f"the other hand also holds in more than {OTHER_HAND_SHARE:.0%} of them): {how}")
     sup = best.metrics.get("support_ratio", 1.0)
     if sup < 0.9:
         best.warnings.append(f"no hand holds the object in {100 * (1 - sup):.0f}% of the frames where it moves or is "
@@ -522,14 +517,20 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
     return best
 
 
+def _hand(hand) -> str:
+    """The hand choice, lower case; RequestError for anything but HANDS."""
+    h = str(hand).lower()
+    if h not in HANDS:
+        raise RequestError(f"unknown hand {hand!r}: use auto (the model chooses), left or right")
+    return h
+
+
 def rank_candidates(scores: list[dict], hand: str = "auto") -> tuple[list[int], bool]:
     """Candidate indices best first by quick_scores' score; for hand "left"/"right", those that
     hold with that hand alone come first (in at least half of the frames to hold, the other hand
     in at most OTHER_HAND_SHARE of them: no hand-over). Also says whether the best misses the
     choice. A candidate without frames to hold (shares None) follows any choice."""
-    hand = str(hand).lower()
-    if hand not in HANDS:
-        raise ValueError(f"unknown hand {hand!r}: use one of {', '.join(HANDS)}")
+    hand = _hand(hand)
     if hand == "auto":
         return sorted(range(len(scores)), key=lambda i: scores[i]["score"]), False
     mine, other = ("held_left", "held_right") if hand == "left" else ("held_right", "held_left")

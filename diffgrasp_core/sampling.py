@@ -378,8 +378,8 @@ class BaselineSampler(Sampler):
 def quick_scores(scene: Scene, res: SampleResult) -> list[dict]:
     """Cheap plausibility per candidate at 15 Hz from the SDF grid (hand vertices, soles):
     penetration p95 (mm), support ratio, in-grasp sliding (mm/s), floor depth (mm), the share of
-    the frames to hold in which each hand holds (held_left, held_right; None without such frames) and a score (lower is
-    better) used to rank candidates."""
+    the frames to hold in which each hand holds (held_left, held_right; None without such
+    frames) and a score (lower is better) used to rank candidates."""
     body, C = scene.body, res.transl.shape[0]
     ids = torch.cat([body.vertex_set("left_hand"), body.vertex_set("right_hand"), body.vertex_set("soles")])
     nl, nr = len(body.vertex_set("left_hand")), len(body.vertex_set("right_hand"))
