@@ -2,7 +2,7 @@
 
 A grasp is the wrist's pose in the object frame (``R_ow``, ``t_ow``: wrist-local points, in the
 body's canonical axes with the wrist joint at the origin, -> object frame) plus the 15 finger
-rotations of that hand (axis-angle). Closing follows DESIGN.md section 9: curl every finger in
+rotations of that hand (axis-angle). Closing: curl every finger in
 one batch of candidate angles, find each segment's first contact (signed distance < 1.5 mm),
 freeze that joint and those nearer the palm, let outer joints keep curling; a segment already
 touching freezes at once."""
