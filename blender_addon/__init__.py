@@ -117,10 +117,12 @@ def _start_from_empty(ob, frame: int, context) -> tuple | None:
     import math
 
     scene = context.scene
-    keep = scene.frame_current
-    scene.frame_set(frame)
-    M = ob.evaluated_get(context.evaluated_depsgraph_get()).matrix_world
-    scene.frame_set(keep)
+    keep = scene.frame_current, scene.frame_subframe
+    try:
+        scene.frame_set(frame)
+        M = ob.evaluated_get(context.evaluated_depsgraph_get()).matrix_world.copy()
+    finally:
+        scene.frame_set(keep[0], subframe=keep[1])
     front = -M.col[1].xyz  # the Empty's -Y axis is the body's front (Blender's front view)
     unit = scene_io.metres_per_unit(scene)
     return (float(M.translation.x) * unit, float(M.translation.y) * unit, math.atan2(front.y, front.x))
@@ -133,8 +135,9 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     object_name: StringProperty(name="Object", description="Object to grasp (default: the active object)")
-    frame_start: IntProperty(name="Start", default=-1, description="-1: the object's animated range")
-    frame_end: IntProperty(name="End", default=-1)
+    frame_start: IntProperty(name="Start", default=-1,
+                             description="First frame (unset, or Start and End both -1: the object's animated range)")
+    frame_end: IntProperty(name="End", default=-1, description="Last frame (unset: the object's animated range)")
     body: EnumProperty(name="Body", items=[("FREE", "Free body", ""), ("SMPLX", "SMPL-X files", "")])
     gender: EnumProperty(name="Gender", items=[("neutral", "Neutral", ""), ("male", "Male", ""), ("female", "Female", "")])
     betas: FloatVectorProperty(name="Betas", size=10, default=(0.0,) * 10)
@@ -166,13 +169,17 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
             raise scene_io.SceneError("no object chosen: select the animated object to grasp")
         if ob.get(scene_io.MARK):
             raise scene_io.SceneError(f"'{ob.name}' is a generated character, not an object to grasp")
-        lo, hi = self.frame_start, self.frame_end
-        if lo < 0 or hi < 0:
+        # a bound left unset (or both at -1, the panel's "animated range") comes from the object's
+        # keyframes; any other value is a frame, negative ones included
+        both_auto = self.frame_start == -1 and self.frame_end == -1
+        lo = None if both_auto or not self.properties.is_property_set("frame_start") else self.frame_start
+        hi = None if both_auto or not self.properties.is_property_set("frame_end") else self.frame_end
+        if lo is None or hi is None:
             rng = scene_io.animated_range(ob)
             if rng is None:
                 rng = (context.scene.frame_start, context.scene.frame_end)
-            lo = rng[0] if lo < 0 else lo
-            hi = rng[1] if hi < 0 else hi
+            lo = rng[0] if lo is None else lo
+            hi = rng[1] if hi is None else hi
         track = scene_io.read_object(context, ob, lo, hi)
         st = _settings_dict(self)
         if self.start_empty:
@@ -188,17 +195,34 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
         req = core_bridge.make_request(c, track, st)
         return c, req, st, ob
 
-    def _build(self, context, c, motion, st, ob):
-        """Main thread: write the result into the scene (and the .npz if asked)."""
+    def _build(self, context, c, motion, st, ob_name: str):
+        """Main thread: write the result into the scene (and the .npz if asked). The object is
+        looked up by name: during an interactive run it may have been deleted or undone."""
         if self.export_path:
-            motion.save(bpy.path.abspath(self.export_path))
+            try:
+                motion.save(bpy.path.abspath(self.export_path))
+            except OSError as e:
+                raise scene_io.SceneError(f"cannot write the .npz {self.export_path}: {e.strerror or e}") from e
+        ob = bpy.data.objects.get(ob_name)
+        if ob is None:
+            raise scene_io.SceneError(f"'{ob_name}' was removed while the grasp was generated: nothing was added"
+                                      + (" (the .npz was written)" if self.export_path else ""))
         t_build = time.perf_counter()
         data = core_bridge.character_data(c, motion, st["smplx_dir"] if st["body"] == "SMPLX" else None,
                                           motion.gender)
-        if st["replace"]:
-            scene_io.remove_generated([o for o in bpy.data.objects if o.get(scene_io.MARK)
-                                       and o.get("diffgrasp_target") == ob.name])
-        rig = scene_io.build_character(context, data, name=f"DiffGrasp_{ob.name}")
+        old = [o for o in bpy.data.objects if o.get(scene_io.MARK) and o.get("diffgrasp_target") == ob.name] \
+            if st["replace"] else []
+        base = f"DiffGrasp_{ob.name}"
+        rig = scene_io.build_character(context, data, name=base)  # the previous one goes only once this worked
+        if old:
+            scene_io.remove_generated(old)
+            if rig.name != base and base not in bpy.data.objects:
+                rig.name = base
+                for child in rig.children:
+                    child.name = base + "_body"
+        if rig.name not in context.view_layer.objects:
+            self.report({"WARNING"}, f"the '{scene_io.COLLECTION}' collection is excluded from this view layer: "
+                                     f"tick it in the Outliner to see {rig.name}")
         rig["diffgrasp_target"] = ob.name
         import json as _json
 
@@ -245,7 +269,10 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
             return self._fail(e)
         except c.guidance.Cancelled:
             return self._fail("cancelled")
-        self._build(context, c, motion, st, ob)
+        try:
+            self._build(context, c, motion, st, ob.name)
+        except scene_io.SceneError as e:
+            return self._fail(e)
         return {"FINISHED"}
 
     # --- interactive: modal with a worker thread ---
@@ -265,9 +292,10 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
         if bpy.app.background:
             return self.execute(context)
         try:
-            self._c, self._req, self._st, self._ob = self._prepare(context)
+            self._c, self._req, self._st, ob = self._prepare(context)
         except (core_bridge.MissingDependencies, ValueError) as e:
             return self._fail(e)
+        self._ob_name = ob.name  # by name: the object may be deleted (or undone) while this runs
         self._cancel = threading.Event()
         self._state = {"frac": 0.0, "stage": "starting", "result": None, "error": None}
         self._t0 = time.time()
@@ -315,7 +343,10 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
             return {"CANCELLED"}
         if st["error"] is not None:
             return self._fail(st["error"])
-        self._build(context, self._c, st["result"], self._st, self._ob)
+        try:
+            self._build(context, self._c, st["result"], self._st, self._ob_name)
+        except scene_io.SceneError as e:
+            return self._fail(e)
         return {"FINISHED"}
 
 

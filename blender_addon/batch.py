@@ -22,8 +22,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("blend", nargs="?", default=None, help="scene to load (bpy module use; blender loads it itself)")
     ap.add_argument("--object", required=True, help="name of the animated object to grasp")
     ap.add_argument("--out", required=True, help="where to save the resulting .blend")
-    ap.add_argument("--frame-start", type=int, default=-1)
-    ap.add_argument("--frame-end", type=int, default=-1)
+    ap.add_argument("--frame-start", type=int, default=None, help="first frame (default: the object's animated range)")
+    ap.add_argument("--frame-end", type=int, default=None, help="last frame (default: the object's animated range)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--candidates", type=int, default=1)
     ap.add_argument("--quality", choices=["FAST", "PAPER"], default="FAST")
@@ -77,9 +77,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: no object named {args.object!r} in the scene (objects: "
               f"{', '.join(o.name for o in bpy.data.objects)[:300]})", file=sys.stderr)
         return 1
+    rng = {k: v for k, v in (("frame_start", args.frame_start), ("frame_end", args.frame_end)) if v is not None}
+    before = {o.as_pointer() for o in bpy.data.objects if o.get("diffgrasp_generated")}
     try:
         res = bpy.ops.diffgrasp.generate_grasp(
-            object_name=args.object, frame_start=args.frame_start, frame_end=args.frame_end, seed=args.seed,
+            object_name=args.object, seed=args.seed, **rng,
             candidates=args.candidates, quality=args.quality, lock_grasp=not args.no_lock, hand=args.hand,
             start_empty=args.start_empty, model=args.model, export_path=args.export_npz)
     except RuntimeError as e:  # the operator's ERROR report
@@ -92,7 +94,9 @@ def main(argv: list[str] | None = None) -> int:
     bpy.ops.wm.save_as_mainfile(filepath=str(out), copy=True)
     print(f"saved {out}")
     if args.render:
-        render(args, bpy)
+        new = [o for o in bpy.data.objects if o.type == "ARMATURE" and o.get("diffgrasp_generated")
+               and o.as_pointer() not in before]
+        render(args, bpy, new[0])
     return 0
 
 
@@ -104,7 +108,8 @@ def _compat():
     raise RuntimeError("the DiffGrasp add-on is not loaded")
 
 
-def render(args, bpy) -> None:
+def render(args, bpy, rig) -> None:
+    """Render the frames of the character just generated (not an older one in the file)."""
     compat = _compat()
     scene = bpy.context.scene
     eng = args.engine.upper()
@@ -112,7 +117,6 @@ def render(args, bpy) -> None:
     if scene.render.engine == "CYCLES":
         scene.cycles.samples = args.samples
         scene.cycles.device = "CPU"
-    rig = next(o for o in bpy.data.objects if o.type == "ARMATURE" and o.get("diffgrasp_generated"))
     fr = [int(round(k.co[0])) for k in compat.all_fcurves(rig.animation_data.action)[0].keyframe_points]
     if scene.camera is None:
         add_camera(bpy, rig)

@@ -64,7 +64,9 @@ def make_request(c, track: dict, settings: dict):
         model=settings.get("model") or None, start=start,
         sampler="paper" if settings.get("quality") == "PAPER" else "fast",
         guidance=any(opts.values()), samples=int(settings.get("candidates", 1)), seed=int(settings.get("seed", 0)),
-        hand=str(settings.get("hand", "AUTO")).lower(), options={**opts, "lock": bool(settings.get("lock_grasp", True))})
+        hand=str(settings.get("hand", "AUTO")).lower(),
+        # the lock belongs to the fast sampler; "Paper" stays the authors' sampler (no lock)
+        options={**opts, **({} if settings.get("quality") == "PAPER" else {"lock": bool(settings.get("lock_grasp", True))})})
 
 
 def character_data(c, motion, body_model_dir: str | None, gender: str) -> dict:

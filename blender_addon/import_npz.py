@@ -32,6 +32,10 @@ def build_scene(npz: str, mesh_path: str, out: str, table: bool = False, body_di
     scene_io, core_bridge, compat = pkg.scene_io, pkg.core_bridge, pkg.compat
     c = core_bridge.core()
     d = c.api.load_motion_npz(npz)
+    missing = [k for k in ("frames", "mocap_frame_rate", "contact", "object_poses", "gender") if k not in d]
+    if missing:
+        raise ValueError(f"{npz} has no {', '.join(repr(k) for k in missing)}: this script imports a DiffGrasp "
+                         "result (the .npz of generate or the add-on's export), with the object's poses")
     metrics = json.loads(str(d["metrics_json"])) if "metrics_json" in d else {}
     motion = SimpleNamespace(betas=d["betas"], poses=d["poses"], trans=d["trans"], frames=d["frames"],
                              fps=float(d["mocap_frame_rate"]), contact=d["contact"], metrics=metrics,

@@ -163,18 +163,51 @@ def build_character(context, result: dict, name: str = "DiffGrasp") -> "bpy.type
     elif coll.name not in context.scene.collection.children:
         context.scene.collection.children.link(coll)
 
+    vl = context.view_layer
+    prev_active = vl.objects.active
+    prev_mode = prev_active.mode if prev_active is not None else "OBJECT"
+    made: list = []  # everything created, removed again if building fails
+    try:
+        rig = _build(context, result, name, coll, made, C, J, V, names, parents)
+    except Exception as e:
+        if vl.objects.active is not None and vl.objects.active.mode != "OBJECT":
+            try:
+                bpy.ops.object.mode_set(mode="OBJECT")
+            except RuntimeError:
+                pass
+        for ob in [m for m in made if isinstance(m, bpy.types.Object)]:
+            bpy.data.objects.remove(ob, do_unlink=True)
+        for d in [m for m in made if not isinstance(m, bpy.types.Object)]:
+            if d.users == 0:
+                getattr(bpy.data, {bpy.types.Armature: "armatures", bpy.types.Mesh: "meshes",
+                                   bpy.types.Action: "actions"}[type(d)]).remove(d)
+        raise SceneError(f"writing the character failed, nothing was added: {e}") from e
+    finally:
+        if prev_active is not None and prev_active.name in vl.objects:
+            vl.objects.active = prev_active
+            if prev_mode != "OBJECT" and prev_active.mode == "OBJECT":
+                try:  # back to the mode the user was in
+                    bpy.ops.object.mode_set(mode=prev_mode)
+                except (RuntimeError, TypeError):
+                    pass
+    return rig
+
+
+def _build(context, result, name, coll, made, C, J, V, names, parents):
     arm = bpy.data.armatures.new(name)
+    made.append(arm)
     rig = bpy.data.objects.new(name, arm)
+    made.append(rig)
     rig[MARK] = True
     unit = metres_per_unit(context.scene)
     if abs(unit - 1.0) > 1e-9:  # built in metres; the object scale maps metres to scene units
         rig.scale = (1.0 / unit,) * 3
-    coll.objects.link(rig)
-    # bones need edit mode on the active object
+    # bones need edit mode on the active object: built in the scene's own collection (always in the
+    # view layer, even where the user excluded or hid "DiffGrasp"), then moved into "DiffGrasp"
+    master = context.scene.collection
+    master.objects.link(rig)
     vl = context.view_layer
-    prev_active = vl.objects.active
-    prev_mode = context.object.mode if context.object else "OBJECT"
-    if prev_mode != "OBJECT":
+    if vl.objects.active is not None and vl.objects.active.mode != "OBJECT":
         bpy.ops.object.mode_set(mode="OBJECT")
     vl.objects.active = rig
     bpy.ops.object.mode_set(mode="EDIT")
@@ -189,13 +222,17 @@ def build_character(context, result: dict, name: str = "DiffGrasp") -> "bpy.type
             b.use_connect = False
         ebones.append(b)
     bpy.ops.object.mode_set(mode="OBJECT")
+    coll.objects.link(rig)
+    master.objects.unlink(rig)
     B = np.stack([np.array(arm.bones[n].matrix_local, dtype=np.float64)[:3, :3] for n in names])  # rest orientations
 
     # the skinned mesh
     me = bpy.data.meshes.new(name + "_body")
+    made.append(me)
     me.from_pydata(V.tolist(), [], result["faces"].tolist())
     me.update()
     body = bpy.data.objects.new(name + "_body", me)
+    made.append(body)
     body[MARK] = True
     coll.objects.link(body)
     body.parent = rig
@@ -230,11 +267,10 @@ def build_character(context, result: dict, name: str = "DiffGrasp") -> "bpy.type
     con = result["contact"].astype(np.float64)
     channels += [('["contact_left"]', 0, con[:, 0], "Contact"), ('["contact_right"]', 0, con[:, 1], "Contact")]
     action = bpy.data.actions.new(name + "_motion")
+    made.append(action)
     compat.write_channels(rig, action, frames, channels, constant={'["contact_left"]', '["contact_right"]'})
     rig["diffgrasp_metrics"] = result.get("metrics_json", "{}")
     rig["diffgrasp_fps"] = float(result["fps"])
-    if prev_active is not None and prev_active.name in vl.objects:
-        vl.objects.active = prev_active
     assert T == len(frames)
     return rig
 

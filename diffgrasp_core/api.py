@@ -118,11 +118,23 @@ class GraspMotion:
         os.close(fd)
         try:
             np.savez(tmp, **self.arrays())
+            os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600 would hide the result from other accounts
             os.replace(tmp, p)
         finally:
             if os.path.exists(tmp):
                 os.unlink(tmp)
         return p
+
+
+def _umask() -> int:
+    """The process' umask without changing it (os.umask sets it, racing other threads)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    return 0o022
 
 
 def load_motion_npz(path: str | Path) -> dict:
@@ -152,6 +164,9 @@ def read_motion_json(path: str | Path) -> dict:
     unknown = set(d) - {"fps", "keyframes", "matrices", "first_frame", "comment"}
     if unknown:
         raise RequestError(f"{p}: unknown key(s) {', '.join(sorted(unknown))}")
+    ff = d.get("first_frame", 0)
+    if isinstance(ff, bool) or not isinstance(ff, (int, float)) or ff != int(ff):
+        raise RequestError(f"{p}: first_frame must be a whole frame number, got {ff!r}")
     return d
 
 

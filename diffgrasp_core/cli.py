@@ -73,9 +73,11 @@ def _cmd_body_picture(args) -> int:
     t = time.time()
     model = load_body_model(args.body, gender=args.gender)
     print(f"loaded {model.data_path} ({model.num_vertices} vertices) in {time.time() - t:.2f} s")
-    betas = [float(b) for b in args.betas.split(",")] if args.betas else None
-    if betas is not None and len(betas) != model.num_betas:
-        betas = (betas + [0.0] * model.num_betas)[: model.num_betas]
+    betas = _parse_floats(args.betas, "--betas") if args.betas else None
+    if betas is not None and len(betas) > model.num_betas:
+        raise RequestError(f"--betas: the body has {model.num_betas} shape coefficients, got {len(betas)}")
+    if betas is not None:
+        betas = betas + [0.0] * (model.num_betas - len(betas))
     out = render_body_sheet(model, args.out, betas=betas)
     print(f"wrote {out}")
     return 0
@@ -182,6 +184,19 @@ def _request_from_args(args):
         options={"lock": False} if getattr(args, "no_lock", False) else {})
 
 
+def _check_writable(out: Path) -> None:
+    """Refuse an output path that cannot be written, before minutes of work are spent."""
+    from .api import RequestError
+
+    if out.is_dir():
+        raise RequestError(f"--out {out} is a folder: give a file name ending in .npz")
+    parent = out.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise RequestError(f"cannot write {out}: {parent} is not a writable folder")
+
+
 def _cmd_generate(args) -> int:
     from .api import generate
 
@@ -191,6 +206,7 @@ def _cmd_generate(args) -> int:
         from .api import RequestError
 
         raise RequestError(f"--out must end in .npz, got {out.name}")
+    _check_writable(out)
     m = generate(req, progress=_Progress(not args.quiet))
     paths = [m.save(out)]
     for i, alt in enumerate(m.alternatives, 1):
@@ -379,6 +395,9 @@ def main(argv: list[str] | None = None) -> int:
     except Cancelled:
         print("cancelled", file=sys.stderr)
         return 130
+    except OSError as e:  # a file that cannot be read or written: say which, no traceback
+        print(f"error: {e.strerror or e}{f': {e.filename}' if e.filename else ''}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

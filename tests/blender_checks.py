@@ -162,6 +162,59 @@ R["runs"]["constraint_track_z"] = [float(tr["matrices"][0, 2, 3]), float(tr["mat
 R["runs"]["constraint_fps"] = tr["fps"]
 run("constraint2997", ob, 29.97, 60, frame_start=1, frame_end=60)
 
+# 3b. the "DiffGrasp" collection excluded from the view layer, then Replace: the new character is
+# built anyway (the user's exclusion kept), and the two earlier ones go only after it exists
+s = fresh(24)
+ob = box()
+lift(ob, 48)
+run("first", ob, 24, 48)
+run("second", ob, 24, 48, seed=1)
+lc = bpy.context.view_layer.layer_collection.children[scene_io.COLLECTION]
+lc.exclude = True
+run("excluded_replace", ob, 24, 48, replace=True, seed=2)
+rigs = [o for o in bpy.data.objects if o.type == "ARMATURE"]
+R["runs"]["excluded_replace"].update(
+    names=[o.name for o in rigs], still_excluded=bpy.context.view_layer.layer_collection.children[scene_io.COLLECTION].exclude,
+    meshes=len([o for o in bpy.data.objects if o.get("diffgrasp_generated") and o.type == "MESH"]))
+# a failure while writing the character leaves nothing behind and says so
+from types import SimpleNamespace  # noqa: E402
+
+d = core.api.load_motion_npz(npz)
+mot = SimpleNamespace(betas=d["betas"], poses=d["poses"], trans=d["trans"], frames=d["frames"],
+                      fps=float(d["mocap_frame_rate"]), contact=d["contact"], metrics={}, gender=str(d["gender"]))
+data = sys.modules[MOD + ".core_bridge"].character_data(core, mot, None, "neutral")
+data["rotations"] = data["rotations"][:, :10]  # breaks the action, after the bones and the mesh exist
+counts = lambda: (len(bpy.data.objects), len(bpy.data.armatures), len(bpy.data.meshes), len(bpy.data.actions))  # noqa: E731
+n0 = counts()
+try:
+    scene_io.build_character(bpy.context, data, name="Broken")
+    R["broken_build"] = {"error": ""}
+except scene_io.SceneError as e:
+    R["broken_build"] = {"error": str(e)}
+R["broken_build"]["unchanged"] = counts() == n0
+# the user's mode is restored: the object in Edit Mode before, in Edit Mode after
+lc.exclude = False
+bpy.context.view_layer.objects.active = ob
+bpy.ops.object.mode_set(mode="EDIT")
+run("edit_mode", ob, 24, 48, replace=True, seed=3)
+R["runs"]["edit_mode"]["mode_after"] = ob.mode
+bpy.ops.object.mode_set(mode="OBJECT")
+# a range with negative frames is used as given
+s = fresh(24)
+ob = box()
+for f, z in ((-30, 0.84), (-5, 0.84), (50, 1.15)):  # keys beyond the range asked for
+    ob.location.z = z
+    ob.keyframe_insert("location", frame=f)
+run("negative_range", ob, 24, 61, frame_start=-20, frame_end=40)  # not the keyed -30..50
+# the Paper quality is the authors' sampler: the add-on does not switch the grasp lock on for it
+req = sys.modules[MOD + ".core_bridge"].make_request(core, scene_io.read_object(bpy.context, ob, -20, 40),
+                                                     {"quality": "PAPER", "lock_grasp": True})
+R["paper_options"] = sorted(req.options)
+req = sys.modules[MOD + ".core_bridge"].make_request(core, scene_io.read_object(bpy.context, ob, -20, 40),
+                                                     {"quality": "FAST", "lock_grasp": True})
+R["fast_options"] = sorted(req.options)
+
+
 # 4. bad inputs: a clear error, nothing added
 def bad(label, **kw):
     n0 = len(bpy.data.objects)

@@ -71,6 +71,24 @@ def test_replace_and_add(checks):
     assert checks["runs"]["add"]["armatures_after_add"] == 2 and checks["runs"]["add"]["meshes"] == 2
 
 
+def test_excluded_collection_replace_and_failed_build(checks):
+    """An excluded "DiffGrasp" collection: the character is still built (the exclusion kept) and
+    Replace removes the earlier ones only once it exists; a failed build leaves nothing behind."""
+    r = checks["runs"]["excluded_replace"]
+    assert r["result"] == ["FINISHED"] and r["names"] == ["DiffGrasp_Box"] and r["meshes"] == 1, r
+    assert r["still_excluded"] is True
+    b = checks["broken_build"]
+    assert "writing the character failed" in b["error"] and b["unchanged"], b
+
+
+def test_users_mode_negative_frames_and_paper_quality(checks):
+    e = checks["runs"]["edit_mode"]
+    assert e["result"] == ["FINISHED"] and e["mode_after"] == "EDIT", e
+    n = checks["runs"]["negative_range"]
+    assert n["result"] == ["FINISHED"] and n["key_frames"] == list(range(-20, 41)), n.get("key_frames")
+    assert "lock" not in checks["paper_options"] and "lock" in checks["fast_options"]
+
+
 @pytest.mark.parametrize("label,text", [
     ("no_object", "no object chosen"), ("empty", "is an empty"), ("not_moving", "never moves"),
     ("short_range", "shorter than two frames"), ("far_with_start", "farther than any reach"),

@@ -91,3 +91,65 @@ def test_core_does_not_import_bpy():
     code = ("import sys, diffgrasp_core, diffgrasp_core.body, diffgrasp_core.rotations, diffgrasp_core.cli, "
             "diffgrasp_core.body.free_body, diffgrasp_core.viz; assert 'bpy' not in sys.modules, 'bpy imported'")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)
+
+
+def _motion_file(tmp_path, **extra):
+    import json
+
+    p = tmp_path / "m.json"
+    keys = [{"frame": 0, "location": [0.1, -0.45, 0.84], "rotation_quaternion": [1, 0, 0, 0]},
+            {"frame": 30, "location": [0.1, -0.45, 1.1], "rotation_quaternion": [1, 0, 0, 0]}]
+    p.write_text(json.dumps({"fps": 30, "keyframes": keys, **extra}))
+    return p
+
+
+@pytest.mark.parametrize("value", ["one", None, 1.5, True])
+def test_motion_json_first_frame_must_be_a_frame_number(tmp_path, value):
+    from diffgrasp_core.api import RequestError, read_motion_json
+
+    with pytest.raises(RequestError, match="first_frame must be a whole frame number"):
+        read_motion_json(_motion_file(tmp_path, first_frame=value))
+    assert read_motion_json(_motion_file(tmp_path, first_frame=-12))["first_frame"] == -12
+
+
+def test_cli_refuses_an_unwritable_output_before_generating(tmp_path, capsys):
+    """A folder named like the output, or a read-only folder: one line, exit 2, before any model
+    is loaded (the model path does not even exist)."""
+    import os
+
+    mot = _motion_file(tmp_path)
+    (tmp_path / "x.npz").mkdir()
+    base = ["generate", "--object", str(REPO / "examples" / "mug" / "mug.ply"), "--motion", str(mot),
+            "--model", str(tmp_path / "no_model")]
+    assert main(base + ["--out", str(tmp_path / "x.npz")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: --out") and "is a folder" in err and "\n" not in err
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    os.chmod(ro, 0o555)
+    try:
+        if os.access(ro, os.W_OK):  # root writes anywhere: nothing to refuse
+            pytest.skip("running as a user who can write into read-only folders")
+        assert main(base + ["--out", str(ro / "sub" / "y.npz")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: cannot write") and "\n" not in err
+    finally:
+        os.chmod(ro, 0o755)
+
+
+def test_saved_motion_is_readable_like_other_files(tmp_path):
+    """GraspMotion.save writes through a temporary file (mkstemp: 0600); the result gets the usual
+    permissions (0666 less the umask), so other accounts (a render farm) can read it."""
+    import os
+
+    from diffgrasp_core.api import GraspMotion, _umask
+
+    T = 3
+    m = GraspMotion(trans=np.zeros((T, 3)), poses=np.zeros((T, 165)), betas=np.zeros(10), gender="neutral",
+                    fps=30.0, contact=np.zeros((T, 2)), object_poses=np.tile(np.eye(4), (T, 1, 1)),
+                    frames=np.arange(T), body_model="free", seed=0)
+    p = m.save(tmp_path / "m.npz")
+    assert os.stat(p).st_mode & 0o777 == 0o666 & ~_umask()
+    umask = os.umask(0)
+    os.umask(umask)
+    assert _umask() == umask
