@@ -208,8 +208,7 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
             raise scene_io.SceneError(f"'{ob_name}' was removed while the grasp was generated: nothing was added"
                                       + (" (the .npz was written)" if self.export_path else ""))
         t_build = time.perf_counter()
-        data = core_bridge.character_data(c, motion, st["smplx_dir"] if st["body"] == "SMPLX" else None,
-                                          motion.gender)
+        data = core_bridge.character_data(c, motion, core_bridge.body_folder(c, st), motion.gender)
         old = [o for o in bpy.data.objects if o.get(scene_io.MARK) and o.get("diffgrasp_target") == ob.name] \
             if st["replace"] else []
         base = f"DiffGrasp_{ob.name}"

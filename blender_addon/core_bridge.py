@@ -34,7 +34,8 @@ def core():
     name = f"{__package__}.diffgrasp_core" if (HERE / "diffgrasp_core" / "__init__.py").is_file() else "diffgrasp_core"
     try:
         mods = {k: importlib.import_module(f"{name}.{m}") for k, m in
-                (("api", "api"), ("fmt", "body.smplx_format"), ("rotations", "rotations"), ("guidance", "guidance"))}
+                (("api", "api"), ("fmt", "body.smplx_format"), ("rotations", "rotations"), ("guidance", "guidance"),
+                 ("body_model", "body.model"))}
     except ImportError as e:
         raise MissingDependencies(f"the DiffGrasp core could not be imported ({e}): reinstall the extension") from e
     return SimpleNamespace(**mods)
@@ -49,6 +50,14 @@ def dependency_status() -> str | None:
         return str(e)
 
 
+def body_folder(c, settings: dict) -> str | None:
+    """The body the settings name: "SMPLX" -> the preferences' folder; "FREE" -> the bundled free
+    body explicitly (not $DIFFGRASP_SMPLX_DIR, which only sets the default where nothing is chosen)."""
+    if settings.get("body") == "SMPLX":
+        return settings.get("smplx_dir") or None
+    return str(c.body_model.BUNDLED_BODY_DIR)
+
+
 def make_request(c, track: dict, settings: dict):
     """track: scene_io.read_object's arrays; settings: the operator's properties as a dict."""
     api = c.api
@@ -60,7 +69,7 @@ def make_request(c, track: dict, settings: dict):
         fps=float(track["fps"]), matrices=track["matrices"], first_frame=int(track["frames"][0]),
         vertices=track["vertices"], faces=track["faces"], betas=betas, name=track.get("name", "object"),
         gender=settings.get("gender", "neutral") if settings.get("body") == "SMPLX" else "neutral",
-        body_model=(settings.get("smplx_dir") or None) if settings.get("body") == "SMPLX" else None,
+        body_model=body_folder(c, settings),
         model=settings.get("model") or None, start=start,
         sampler="paper" if settings.get("quality") == "PAPER" else "fast",
         guidance=any(opts.values()), samples=int(settings.get("candidates", 1)), seed=int(settings.get("seed", 0)),

@@ -346,7 +346,8 @@ def build_parser() -> argparse.ArgumentParser:
     ge.add_argument("--hand", type=str.lower, choices=["auto", "left", "right"], default="auto",
                     help="the hand to grasp with: the body stands with the object on that side and candidates "
                          "holding with it rank first (default auto: the model chooses)")
-    ge.add_argument("--body-model", default=None, help="folder with your SMPL-X files (default: the free body)")
+    ge.add_argument("--body-model", default=None,
+                    help="folder with your SMPL-X files (default: $DIFFGRASP_SMPLX_DIR if set, else the free body)")
     ge.add_argument("--gender", default="neutral", help="neutral, male or female (with real SMPL-X files)")
     ge.add_argument("--betas", default=None, help="comma-separated shape coefficients (up to 10)")
     ge.add_argument("--start", default=None, help="X,Y,HEADING: pin the pelvis' start (m, m, radians from +x)")

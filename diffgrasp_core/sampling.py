@@ -24,7 +24,7 @@ from .body.model import BodyModel
 from .checkpoint import LoadedModel
 from .geometry import ObjectGeometry, SDFGrid, bps_encode
 from .guidance import GuidanceConfig, GuidanceContext, check_cancel, guide
-from .representation import (MOTION_DIM, WRISTS, CanonicalFrame, identity_condition, object_condition, pack_motion,
+from .representation import (MOTION_DIM, TRANSL, WRISTS, CanonicalFrame, identity_condition, object_condition, pack_motion,
                              unpack_motion)
 from .data.clips import _slerp
 from .rotations import matrix_to_quaternion, quaternion_to_matrix
@@ -160,6 +160,38 @@ def sampling_net(net: torch.nn.Module, cfg: SamplerConfig) -> tuple[torch.nn.Mod
     return net.eval(), torch.float32
 
 
+def _shift_transl(x: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    """The motion (..., MOTION_DIM) with d (3,) added to its root translation."""
+    if not bool(d.abs().max() > 0):
+        return x
+    x = x.clone()
+    x[..., TRANSL] = x[..., TRANSL] + d.to(x.dtype)
+    return x
+
+
+def training_rest_pelvis(config: dict):
+    """The rest pelvis of the body a model was trained with, as (at_zero (3,), dirs (3, 10)) so that
+    pelvis(betas) = at_zero + dirs @ betas; the network's root translation is relative to it (smplx's
+    ``transl`` convention). From the model's config (recorded since session 10), else, for older
+    models trained without ``--body``, the bundled free body's. None where unknown."""
+    rp = config.get("rest_pelvis")
+    if rp is not None:
+        return torch.tensor(rp["at_zero"], dtype=torch.float64), torch.tensor(rp["dirs"], dtype=torch.float64)
+    if (config.get("train") or {}).get("body") is None:
+        from .body.model import BUNDLED_BODY_DIR, load_body_model
+
+        return rest_pelvis_params(load_body_model(BUNDLED_BODY_DIR))
+    return None
+
+
+def rest_pelvis_params(body: BodyModel):
+    """(at_zero (3,), dirs (3, NB)) of a body's rest pelvis, linear in the betas."""
+    nb = body.num_betas
+    with torch.no_grad():
+        j = body.rest_joints(torch.cat([torch.zeros(1, nb), torch.eye(nb)]).to(body.J_template.dtype))[:, 0]
+    return j[0].double(), (j[1:] - j[:1]).T.double()
+
+
 class Sampler:
     """Binds a loaded model to a sampler configuration (bf16 copy and scheduler made once)."""
 
@@ -172,6 +204,19 @@ class Sampler:
         self.sched.set_timesteps(min(cfg.steps, self.sched.N))
         self.stats = model.stats
         self.basis = model.basis.cpu().numpy()
+        self._train_pelvis = training_rest_pelvis(model.config)
+
+    def pelvis_shift(self, body: BodyModel, betas: torch.Tensor) -> torch.Tensor:
+        """(3,) the training body's rest pelvis minus this body's, for these betas: the network's
+        root translation + this = the body's own (zero when they are the same body). Without it, a
+        body whose origin is not at its pelvis (real SMPL-X files: tens of cm from it) would stand
+        that far off where the model put it."""
+        if self._train_pelvis is None:
+            return torch.zeros(3)
+        at0, dirs = self._train_pelvis
+        b = betas.double()[: dirs.shape[1]]
+        with torch.no_grad():
+            return (at0 + dirs[:, : len(b)] @ b - body.rest_joints(betas)[0].double()).float()
 
     # --- conditions of one window for C candidates in their canonical frames ---
     def conditions(self, scene: Scene, sl: slice, frames: list[CanonicalFrame]):
@@ -198,6 +243,7 @@ class Sampler:
         starts = window_starts(Lp, T, cfg.overlap)
         gens = [torch.Generator().manual_seed(int(s)) for s in seeds]
         J0 = scene.body.rest_joints(scene.betas)[0]  # rest pelvis (global orientation turns about it)
+        d = self.pelvis_shift(scene.body, scene.betas)  # network root translation -> this body's
         out_tr = torch.zeros(C, Lp, 3)
         out_rm = torch.eye(3).repeat(C, Lp, 55, 1, 1)
         out_kappa = torch.zeros(C, Lp, 2, 3)
@@ -235,7 +281,7 @@ class Sampler:
                     with torch.no_grad():
                         jts = scene.body(rm, scene.betas, tr).joints
                     kap = jts[:, list(WRISTS)] - W[b, :n_known, None, 0:3]
-                    known_x[b, :n_known] = pack_motion(tr, rm, kap)
+                    known_x[b, :n_known] = pack_motion(tr - d, rm, kap)
                 known = torch.zeros(C, T, dtype=torch.bool)
                 known[:, :max(1, n_known - cfg.blend_frames)] = True
             timings["conditions"] += time.perf_counter() - t0
@@ -243,13 +289,13 @@ class Sampler:
                                   scene.body.vertex_set("soles"), known=known, cancel=cancel,
                                   pen_ids={h: scene.body.vertex_set(n)[::4] for h, n in
                                            ((0, "left_hand"), (1, "right_hand"))})
-            x0, rep = self._window(ctx, W, bps, ident, gens, known, known_x, timings, tick, cancel)
+            x0, rep = self._window(ctx, W, bps, ident, gens, known, known_x, timings, tick, cancel, d)
             reports.append(rep)
             u = unpack_motion(x0)
             n_imp = int(known[0].sum()) if known is not None else 0
             for b, cf in enumerate(frames):
                 inv = cf.inverse()
-                go, tr = inv.body(u["rotmats"][b, :, 0], u["transl"][b], J0)
+                go, tr = inv.body(u["rotmats"][b, :, 0], u["transl"][b] + d, J0)
                 rm_w = torch.cat([go[:, None], u["rotmats"][b, :, 1:]], 1)
                 R = inv.rotations(torch.eye(3))  # kappa is a world offset: rotate it back
                 kap_w = u["kappa"][b] @ R.T
@@ -300,8 +346,10 @@ class Sampler:
             tick()
         return x
 
-    def _window(self, ctx, W, bps, ident, gens, known, known_x, timings, tick, cancel):
+    def _window(self, ctx, W, bps, ident, gens, known, known_x, timings, tick, cancel, shift=None):
+        """One window; x0 in the network's space; guidance sees it in the body's (+ shift)."""
         cfg, st = self.cfg, self.stats
+        shift = torch.zeros(3) if shift is None else shift
         dt = self.dtype
         t0 = time.perf_counter()
         with torch.no_grad():
@@ -314,8 +362,8 @@ class Sampler:
             if cfg.guidance and state["guided"] is None and n <= cfg.guide_at:
                 timings["denoise"] += time.perf_counter() - state["t"]
                 t1 = time.perf_counter()
-                g, state["report"] = guide(st.denorm_motion(x0), ctx, cfg.guide)
-                state["guided"] = st.norm_motion(g)
+                g, state["report"] = guide(_shift_transl(st.denorm_motion(x0), shift), ctx, cfg.guide)
+                state["guided"] = st.norm_motion(_shift_transl(g, -shift))
                 timings["guidance"] += time.perf_counter() - t1
                 tick(20, "guidance")
                 state["t"] = time.perf_counter()
@@ -330,7 +378,8 @@ class Sampler:
         out = st.denorm_motion(x)
         if cfg.guidance and cfg.reguide_last:
             t1 = time.perf_counter()
-            out, report2 = guide(out, ctx, cfg.guide)
+            out, report2 = guide(_shift_transl(out, shift), ctx, cfg.guide)
+            out = _shift_transl(out, -shift)
             report["last"] = report2
             timings["guidance"] += time.perf_counter() - t1
         if known is not None:
@@ -350,7 +399,7 @@ class BaselineSampler(Sampler):
         self.stages = len(models)
         self.nets = {name: self.net if m is first else sampling_net(m.net, cfg)[0] for name, m in models.items()}
 
-    def _window(self, ctx, W, bps, ident, gens, known, known_x, timings, tick, cancel):
+    def _window(self, ctx, W, bps, ident, gens, known, known_x, timings, tick, cancel, shift=None):
         from .baselines import TASKS, assemble, norm_hands, target_of_motion
 
         dt = self.dtype

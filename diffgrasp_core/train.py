@@ -180,6 +180,10 @@ def train(cfg: TrainConfig, progress=print) -> Path:
         torch.distributed.barrier()
 
     body = load_body_model(cfg.body).to(device)
+    from .sampling import rest_pelvis_params
+
+    rest_pelvis = {k: v.tolist() for k, v in zip(("at_zero", "dirs"), rest_pelvis_params(body.cpu()))}
+    body = body.to(device)
     task = None
     over = dict(cfg.net_overrides or {})
     if cfg.task != "diffgrasp":
@@ -335,10 +339,12 @@ def train(cfg: TrainConfig, progress=print) -> Path:
             if task is None:
                 save_model(out, released, stats, torch.as_tensor(ds.basis),
                            {"train": cfg.to_dict(), "loss": dataclasses.asdict(cfg.loss), "steps": step,
-                            "genders": contact["genders"], "guidance": {"contact_threshold": contact["wrist_threshold"]}},
+                            "genders": contact["genders"], "guidance": {"contact_threshold": contact["wrist_threshold"]},
+                            "rest_pelvis": rest_pelvis},
                            extra={"hand_contact_rest": contact["hand_contact_rest"]})
             else:
-                save_model(out, released, stats, torch.as_tensor(ds.basis), {"train": cfg.to_dict(), "steps": step})
+                save_model(out, released, stats, torch.as_tensor(ds.basis),
+                           {"train": cfg.to_dict(), "steps": step, "rest_pelvis": rest_pelvis})
     if log:
         log.close()
     if ws > 1:

@@ -37,7 +37,8 @@ def _grab_fixture(root):
                      body={"params": {"fullpose": full, "transl": np.zeros((T, 3), np.float32)},
                            "vtemp": f"tools/subject_meshes/{subj}.ply"},
                      object={"params": {"transl": np.linspace([0, -0.4, 0.8], [0, -0.4, 1.0], T).astype(np.float32),
-                                        "global_orient": np.zeros((T, 3), np.float32)},
+                                        "global_orient": np.linspace([0.0, 0.0, 0.0], [0.6, -0.3, 0.9], T)
+                                        .astype(np.float32)},
                              "object_mesh": f"tools/meshes/{obj}.ply"})
     return truth
 
@@ -62,6 +63,28 @@ def test_prepare_grab(tmp_path):
     assert c.fps == 15.0 and c.frames == 30  # 240 frames at 120 fps -> 2 s at 15 Hz
     assert np.allclose(c.betas, truth["s1"], atol=1e-3)
     assert np.allclose(c.obj_transl[-1], [0, -0.4, 0.8 + 0.2 * (29 / 15 * 120) / 239], atol=1e-4)  # resampled in time
+    # GRAB's ObjectModel: world = v @ R(global_orient) + transl (row vectors); our clip's rotation
+    # must put the mesh's vertices at the same places
+    import torch
+
+    from diffgrasp_core.rotations import axis_angle_to_matrix
+
+    src = np.load(tmp_path / "GRAB" / "grab" / "s1" / "mug_lift.npz", allow_pickle=True)["object"].item()["params"]
+    v = trimesh.load(tmp_path / "GRAB" / "tools" / "meshes" / "mug.ply", process=False).vertices
+    R = axis_angle_to_matrix(torch.as_tensor(src["global_orient"][0:1])).numpy()[0]
+    grab_world = v @ R + src["transl"][0]
+    ours = v @ c.obj_rot[0].T + c.obj_transl[0]
+    assert np.abs(grab_world - ours).max() < 1e-5
+    last = int(round(29 / 15 * 120))  # the source frame of the clip's last frame
+    R = axis_angle_to_matrix(torch.as_tensor(src["global_orient"][last:last + 1])).numpy()[0]
+    assert np.abs((v @ R + src["transl"][last]) - (v @ c.obj_rot[-1].T + c.obj_transl[-1])).max() < 2e-3
+
+
+def test_prepare_grab_from_the_grab_folder_itself(tmp_path):
+    """--root pointing at GRAB/grab: the files' paths (tools/...) are relative to the folder above."""
+    _grab_fixture(tmp_path / "GRAB")
+    out = prepare_grab(tmp_path / "GRAB" / "grab", tmp_path / "out", trust=True, progress=lambda *a: None)
+    assert (out / "clips" / "s1_mug_lift.npz").is_file()
 
 
 def test_prepare_arctic_units_articulation_and_paths(tmp_path):
@@ -84,9 +107,15 @@ def test_prepare_arctic_units_articulation_and_paths(tmp_path):
         obj[:, 0] = np.linspace(0, art, T)
         obj[:, 4:7] = [0, -400, 900]  # mm
         np.save(root / "raw_seqs" / "s01" / f"{o}_grab_01.object.npy", obj)
+    (root / "raw_seqs" / "s09").mkdir()
+    trimesh.Trimesh(v, d.faces, process=False).export(root / "meta" / "subject_vtemplates" / "s09.obj")
+    np.save(root / "raw_seqs" / "s09" / "box_use_01.smplx.npy", params, allow_pickle=True)
+    np.save(root / "raw_seqs" / "s09" / "box_use_01.object.npy", np.load(root / "raw_seqs" / "s01" / "box_grab_01.object.npy"))
     msgs = []
     out = prepare_arctic(root, tmp_path / "out", trust=True, progress=msgs.append)
     assert any("skip s01/laptop_grab_01" in m for m in msgs)
+    assert any("RMS residual 0.0 mm" in m for m in msgs)  # the template is exactly the body: a perfect fit
+    assert json.loads((out / "split.json").read_text())["test_subjects"] == ["s09_box_use_01"]
     c = Clip.load(out / "clips" / "s01_box_grab_01.npz")
     assert np.allclose(c.obj_transl[0], [0, -0.4, 0.9]) and c.frames == 30
     mesh = trimesh.load(out / "objects" / "box.ply")

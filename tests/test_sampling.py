@@ -409,3 +409,52 @@ def test_generate_inside_a_callers_inference_mode(tiny_model, box):
     with torch.no_grad():
         m2 = generate(request(tiny_model, box))
     assert m.poses.shape == m2.poses.shape and np.isfinite(m.poses).all()
+
+
+# --- a body whose origin is not at its pelvis (as real SMPL-X files: tens of cm from it) ---
+def _offset_body(folder, offset):
+    """The free body with its mesh (and so its joints) moved by ``offset`` in its own frame."""
+    from diffgrasp_core.body.model import BUNDLED_BODY_DIR
+
+    with np.load(BUNDLED_BODY_DIR / "smplx" / "SMPLX_NEUTRAL.npz", allow_pickle=False) as z:
+        d = {k: z[k] for k in z.files}
+    d["v_template"] = d["v_template"] + np.asarray(offset, d["v_template"].dtype)
+    (folder / "smplx").mkdir(parents=True)
+    np.savez(folder / "smplx" / "SMPLX_NEUTRAL.npz", **d)
+    return folder
+
+
+@pytest.mark.parametrize("with_recorded_pelvis", [True, False])
+def test_the_body_stands_where_the_model_put_it_whatever_its_origin(tiny_model, box, tmp_path, with_recorded_pelvis):
+    """The network's root translation is relative to its training body's rest pelvis (smplx's
+    transl convention); sampling with another body file must place that body's pelvis, hands and
+    feet where the model meant, not shifted by the difference of the two origins. Checked with the
+    free body moved 35 cm down in its own frame (an SMPL-X-like origin): same world pelvis and
+    hands as with the free body itself, with the rest pelvis recorded in the model's config (new
+    models) and derived from the free body (models trained before it was recorded)."""
+    import shutil
+
+    from diffgrasp_core.body import load_body_model
+    from diffgrasp_core.body.model import BUNDLED_BODY_DIR
+
+    model = tiny_model
+    if not with_recorded_pelvis:
+        model = tmp_path / "old_model"
+        shutil.copytree(tiny_model, model)
+        cfg = json.loads((model / "config.json").read_text())
+        assert "rest_pelvis" in cfg  # training records it
+        del cfg["rest_pelvis"]
+        (model / "config.json").write_text(json.dumps(cfg))
+    other = _offset_body(tmp_path / "other", (0.0, -0.35, 0.0))
+    runs = {}
+    for name, folder in (("free", None), ("other", str(other))):
+        m = generate(request(model, box, body_model=folder, seed=3, start=(0.1, -0.95, math.pi / 2)))
+        body = load_body_model(folder or BUNDLED_BODY_DIR)
+        rm = axis_angle_to_matrix(torch.as_tensor(m.poses.reshape(-1, 55, 3), dtype=torch.float32))
+        with torch.no_grad():
+            out = body(rm, torch.as_tensor(m.betas, dtype=torch.float32)[None].expand(len(rm), -1),
+                       torch.as_tensor(m.trans, dtype=torch.float32))
+        runs[name] = out.joints.numpy()
+    pelvis_gap = np.abs(runs["free"][:, 0] - runs["other"][:, 0]).max()
+    wrist_gap = np.abs(runs["free"][:, [20, 21]] - runs["other"][:, [20, 21]]).max()
+    assert pelvis_gap < 0.01 and wrist_gap < 0.02, (pelvis_gap, wrist_gap)

@@ -5,7 +5,12 @@ clips/*.npz at 15 Hz, split.json with the paper's protocol).
 GRAB's ``.npz`` files hold pickled dicts and ARCTIC's ``.npy`` files are pickled dicts, so reading
 them unpickles: only with ``--trust-dataset`` and only files under the root the user names.
 The paper's protocol: subjects s1-s8 train (5% of their clips for validation), s9-s10 test;
-apple, toothbrush, train, cubelarge, phone held out as unseen objects.
+apple, toothbrush, train, cubelarge, phone held out as unseen objects (not GRAB's own object split,
+which holds out mug, wineglass, camera, binoculars, fryingpan and toothpaste).
+
+The subjects' personal templates are fitted to 10 betas of the *neutral* model of the SMPL-X
+folder given (``--body``), the body training uses (one body for every clip; the gender stays a
+label of the clip): train with the same ``--body``.
 """
 from __future__ import annotations
 
@@ -19,7 +24,14 @@ from ..rotations import axis_angle_to_matrix
 from .clips import Clip, DataError, resample_clip, write_objects_json
 
 PAPER_HELD_OUT = ("apple", "toothbrush", "train", "cubelarge", "phone")
-TEST_SUBJECTS = ("s9", "s10")
+TEST_SUBJECTS = (9, 10)  # GRAB names them s9, s10; ARCTIC s09, s10
+
+
+def _subject_number(subject: str) -> int | None:
+    try:
+        return int(str(subject).lstrip("sS"))
+    except ValueError:
+        return None
 
 
 def _under(root: Path, p: Path) -> Path:
@@ -36,7 +48,8 @@ def _load_pickled(root: Path, path: Path, trust: bool):
     p = _under(root, path)
     if p.suffix == ".npz":
         with np.load(p, allow_pickle=True) as z:
-            return {k: (z[k].item() if z[k].dtype == object and z[k].shape == () else z[k]) for k in z.files}
+            d = {k: z[k] for k in z.files}  # each z[k] decompresses (and unpickles) again: once
+        return {k: (v.item() if v.dtype == object and v.shape == () else v) for k, v in d.items()}
     return np.load(p, allow_pickle=True).item()
 
 
@@ -50,12 +63,27 @@ def fit_betas(body_data, template: np.ndarray, num_betas: int = 10) -> np.ndarra
     return np.linalg.lstsq(A, b, rcond=None)[0].astype(np.float32)
 
 
+def fit_residual_mm(body_data, template: np.ndarray, betas: np.ndarray) -> float:
+    """RMS vertex distance (mm) between a template and its betas fit: personal templates carry detail
+    10 betas cannot hold; a large value means the wrong body folder (or topology)."""
+    fit = body_data.v_template + body_data.shapedirs[:, :, :len(betas)] @ betas
+    return float(np.sqrt(((fit - template) ** 2).sum(-1).mean()) * 1000.0)
+
+
+def _fit_subject(body_data, template: np.ndarray, who: str, progress) -> np.ndarray:
+    b = fit_betas(body_data, template)
+    r = fit_residual_mm(body_data, template, b)
+    progress(f"{who}: template fitted to 10 betas of the neutral body, RMS residual {r:.1f} mm"
+             + ("  (warning: large; is --body the SMPL-X folder the dataset was made with?)" if r > 5.0 else ""))
+    return b
+
+
 def _split(clips: list[Clip]) -> dict:
     split = {"train": [], "val": [], "test_objects": [], "test_subjects": []}
     for k, c in enumerate(clips):
         if c.object_id in PAPER_HELD_OUT:
             split["test_objects"].append(c.clip_id)
-        elif c.subject in TEST_SUBJECTS:
+        elif _subject_number(c.subject) in TEST_SUBJECTS:
             split["test_subjects"].append(c.clip_id)
         elif k % 20 == 0:
             split["val"].append(c.clip_id)
@@ -87,6 +115,13 @@ def _write(out: Path, clips: list[Clip], meshes: dict, source: str) -> Path:
     return out
 
 
+def _existing(p: Path, seq: Path) -> Path:
+    if not p.is_file():
+        raise DataError(f"{seq.name} names {p}, which does not exist: pass --root as the folder that holds "
+                        "grab/ and tools/ (the GRAB download's layout)")
+    return p
+
+
 def prepare_grab(root: str | Path, out: str | Path, body_path=None, trust: bool = False, fps: float = 15.0,
                  progress=print) -> Path:
     """GRAB: ``grab/sXX/<object>_<intent>.npz`` (120 fps) -> our format at ``fps``. Uses
@@ -95,11 +130,14 @@ def prepare_grab(root: str | Path, out: str | Path, body_path=None, trust: bool 
     from ..body.model import find_model_file, read_model_file
 
     root = Path(root)
-    seqs = sorted((root / "grab").glob("s*/*.npz")) if (root / "grab").is_dir() else sorted(root.glob("s*/*.npz"))
+    if (root / "grab").is_dir():
+        seqs, base = sorted((root / "grab").glob("s*/*.npz")), root
+    else:  # --root pointing at the grab/ folder itself: its files' paths are relative to the folder above
+        seqs, base = sorted(root.glob("s*/*.npz")), root.parent
     if not seqs:
-        raise DataError(f"no GRAB sequences under {root} (expected grab/sXX/<object>_<intent>.npz)")
+        raise DataError(f"no GRAB sequences under {root} (expected grab/sXX/<object>_<intent>_<n>.npz)")
     clips, meshes, betas_cache = [], {}, {}
-    bodies = {}
+    neutral = read_model_file(find_model_file(body_path, "neutral"))
     for k, s in enumerate(seqs):
         d = _load_pickled(root, s, trust)
         subject = str(d.get("sbj_id", s.parent.name))
@@ -111,16 +149,17 @@ def prepare_grab(root: str | Path, out: str | Path, body_path=None, trust: bool 
         T = full.shape[0]
         transl = np.asarray(bp["transl"], np.float32).reshape(T, 3)
         op = d["object"]["params"]
+        # GRAB's ObjectModel places vertices as v @ R(global_orient) + transl (row vectors), i.e.
+        # world = R^T v + t: our clips hold the rotation that maps object to world, R^T
         orot = axis_angle_to_matrix(torch.as_tensor(np.asarray(op["global_orient"], np.float32).reshape(T, 3))).numpy()
+        orot = np.ascontiguousarray(orot.transpose(0, 2, 1))
         otr = np.asarray(op["transl"], np.float32).reshape(T, 3)
         if obj not in meshes:
-            meshes[obj] = _read_mesh(root / str(d["object"]["object_mesh"]))
-        key = (subject, gender)
+            meshes[obj] = _read_mesh(_existing(base / str(d["object"]["object_mesh"]), s))
+        key = subject
         if key not in betas_cache:
-            if gender not in bodies:
-                bodies[gender] = read_model_file(find_model_file(body_path, gender))
-            tv, _ = _read_mesh(root / str(d["body"]["vtemp"]))
-            betas_cache[key] = fit_betas(bodies[gender], tv)
+            tv, _ = _read_mesh(_existing(base / str(d["body"]["vtemp"]), s))
+            betas_cache[key] = _fit_subject(neutral, tv, f"[grab] {subject}", progress)
         c = Clip(f"{subject}_{s.stem}", obj, subject, gender, betas_cache[key], fr, transl, full, orot, otr)
         clips.append(resample_clip(c, fps))
         progress(f"[grab] {k + 1}/{len(seqs)} {s.relative_to(root)}: {T} frames at {fr:g} fps")
@@ -137,13 +176,18 @@ def prepare_arctic(root: str | Path, out: str | Path, body_path=None, trust: boo
     from ..body.model import find_model_file, read_model_file
 
     root = Path(root)
+    for cand in (root, root / "data", root / "arctic_data" / "data"):  # the folder holding raw_seqs/ and meta/
+        if (cand / "raw_seqs").is_dir():
+            root = cand
+            break
     seqs = sorted(root.glob("raw_seqs/s*/*.smplx.npy"))
     if not seqs:
         raise DataError(f"no ARCTIC sequences under {root} (expected raw_seqs/sXX/<object>_<action>.smplx.npy)")
     misc = {}
     if (root / "meta" / "misc.json").is_file():
         misc = json.loads((root / "meta" / "misc.json").read_text())
-    clips, meshes, betas_cache, bodies = [], {}, {}, {}
+    clips, meshes, betas_cache = [], {}, {}
+    neutral = read_model_file(find_model_file(body_path, "neutral"))
     for k, s in enumerate(seqs):
         subject = s.parent.name
         name = s.name[: -len(".smplx.npy")]
@@ -168,10 +212,8 @@ def prepare_arctic(root: str | Path, out: str | Path, body_path=None, trust: boo
             meshes[obj] = _read_mesh(root / "meta" / "object_vtemplates" / obj / "mesh.obj", scale=1 / 1000.0)
         key = subject
         if key not in betas_cache:
-            if gender not in bodies:
-                bodies[gender] = read_model_file(find_model_file(body_path, gender))
             tv, _ = _read_mesh(root / "meta" / "subject_vtemplates" / f"{subject}.obj")
-            betas_cache[key] = fit_betas(bodies[gender], tv)
+            betas_cache[key] = _fit_subject(neutral, tv, f"[arctic] {subject}", progress)
         c = Clip(f"{subject}_{name}", obj, subject, gender, betas_cache[key], 30.0, transl,
                  pose.reshape(T, 55, 3), orot, otr)
         clips.append(resample_clip(c, fps))
