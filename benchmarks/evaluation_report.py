@@ -30,7 +30,7 @@ def methods(model, paper_clips, ablations=(), baselines=None):
         "DiffGrasp, guidance, no grasp lock (fast)": lambda d, s, n: evaluate(d, s, model=model, n_clips=n,
                                                                                options={"lock": False}),
         "DiffGrasp, no guidance (fast)": lambda d, s, n: evaluate(d, s, model=model, n_clips=n, guidance=False),
-        "DiffGrasp, guidance (paper sampler)": lambda d, s, n: evaluate(d, s, model=model, n_clips=min(n, paper_clips),
+        "DiffGrasp, guidance (paper sampler)": lambda d, s, n: evaluate(d, s, model=model, n_clips=n, limit=paper_clips,
                                                                          sampler="paper"),
         "Nearest-neighbour retrieval": lambda d, s, n: retrieval_baseline(d, s, n),
         "Teacher (the generator, given the object motion)": lambda d, s, n: teacher_baseline(d, s, n),

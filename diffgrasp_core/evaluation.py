@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .api import GraspMotion, GraspRequest, cached_sdf, generate, get_body, interpolate_poses, motion_geometry
+from .api import (GraspMotion, GraspRequest, cached_sdf, generate, get_body, get_model, interpolate_poses,
+                  motion_geometry)
 from .data.clips import Clip, read_dataset, resample_clip
 from .geometry import load_object
 from .metrics import MotionGeometry, paper_metrics, plausibility_metrics
@@ -50,10 +51,13 @@ def geometry_of(body, poses, transl, betas, geom, obj_rot, obj_transl, grid=None
     return motion_geometry(body, poses, transl, betas, geom, obj_rot, obj_transl, grid)
 
 
-def score_clip(body, clip: Clip, geom, grid, poses, transl, betas, seconds: float) -> dict:
+def score_clip(body, clip: Clip, geom, grid, poses, transl, betas, seconds: float, object_path=None) -> dict:
     """One method's motion (poses (T, 55, 3) axis-angle, transl (T, 3), betas) on a test clip at
-    15 Hz: the paper's metrics against the clip, the plausibility metrics and the time."""
-    pred = geometry_of(body, poses, transl, betas, geom, clip.obj_rot, clip.obj_transl, grid)
+    15 Hz: the paper's metrics against the clip, the plausibility metrics and the time. The
+    prediction's hands are measured against the object path it was given (``object_path`` = (R, t),
+    e.g. the simplified keyframed one; default the clip's), the ground truth's against its own."""
+    R, t = object_path if object_path is not None else (clip.obj_rot, clip.obj_transl)
+    pred = geometry_of(body, poses, transl, betas, geom, R, t, grid)
     true = geometry_of(body, clip.poses, clip.transl, clip.betas, geom, clip.obj_rot, clip.obj_transl, grid)
     row = paper_metrics(pred, true)
     rest = np.setdiff1d(np.arange(body.num_vertices), np.concatenate(pred.hand_ids))[::8]
@@ -64,7 +68,13 @@ def score_clip(body, clip: Clip, geom, grid, poses, transl, betas, seconds: floa
 
 
 def mean_rows(rows: list[dict]) -> dict:
+    """Clip means, except the collision depth: pooled over every clip's colliding pairs."""
     out = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]} if rows else {}
+    if rows and "collision_count" in rows[0]:
+        n = sum(r["collision_count"] for r in rows)
+        out["collision_count"] = float(n)
+        out["collision_depth_total_cm"] = float(sum(r["collision_depth_total_cm"] for r in rows))
+        out["collision_depth"] = out["collision_depth_total_cm"] / n if n else 0.0
     out["clips"] = len(rows)
     return out
 
@@ -81,14 +91,17 @@ def simplified_track(clip: Clip, keys: int) -> tuple[np.ndarray, np.ndarray]:
 def evaluate(data: str | Path, split: str, model: str | None = None, n_clips: int | None = 12, sampler: str = "fast",
              guidance: bool = True, options: dict | None = None, simplify: int | None = None, seed: int = 0,
              samples: int = 1, betas: tuple | None = None, progress=None, method: str = "diffgrasp",
-             clip_seed: int = 0) -> dict:
+             clip_seed: int = 0, limit: int | None = None) -> dict:
     """Mean metrics over the split's clips (or a subset of ``n_clips``, drawn with ``clip_seed``:
-    another seed gives another subset, e.g. for choosing between models). ``betas``
+    another seed gives another subset, e.g. for choosing between models; ``limit``: only the first
+    ``limit`` of that subset, for slow samplers, so their clips are among the others'). ``betas``
     replaces the subjects' shapes (a differently proportioned body: then only the plausibility
     metrics mean something, the ground truth has another body)."""
     idx = read_dataset(data)
-    clips = test_clips(data, split, n_clips, seed=clip_seed)
+    clips = test_clips(data, split, n_clips, seed=clip_seed)[:limit]
     body = get_body(None, "neutral")
+    if method == "diffgrasp":
+        get_model(model)  # loaded before the clock starts: every clip's time is the generation's
     rows = []
     objects = {}
     for i, c in enumerate(clips):
@@ -105,7 +118,8 @@ def evaluate(data: str | Path, split: str, model: str | None = None, n_clips: in
         t0 = time.perf_counter()
         m: GraspMotion = generate(req)
         dt = time.perf_counter() - t0
-        row = score_clip(body, c, g, cached_sdf(g), m.poses.reshape(-1, 55, 3), m.trans, m.betas, dt)
+        row = score_clip(body, c, g, cached_sdf(g), m.poses.reshape(-1, 55, 3), m.trans, m.betas, dt,
+                         object_path=None if simplify is None else (R, t))
         rows.append(row)
         if progress:
             progress(i + 1, len(clips), row)

@@ -6,13 +6,18 @@ Inputs are plain arrays (numpy, metres, world z-up) of one motion:
 Definitions (our reading of the paper where it is terse):
 - hands_jpe / mpjpe / mpvpe (cm): mean Euclidean error of the 2 x 16 hand joints (wrist + 15
   finger joints) / all 55 joints / all vertices.
-- foot_sliding (cm per frame): horizontal motion of the ankle and foot joints between frames
-  while they are within 5 cm of the floor, weighted by (2 - 2^(h / 5 cm)) (as HuMoR/OMOMO).
+- foot_sliding (cm per frame): horizontal motion of the ankle and foot (toe) joints between
+  frames while they are near the floor (ankles below 8 cm, toes below 4 cm), weighted by
+  (2 - 2^(h / H)), summed and divided by all frames, averaged over the four joints (OMOMO's
+  definition; before session 10 one 5 cm threshold, under which a standing ankle, 7.7 cm up on
+  the free body, never counted).
 - collision_pct / collision_depth (cm): share of (frame, hand vertex) pairs inside the object
-  deeper than 5 mm, and the mean depth of those (0 if none). The paper's "inside and the
+  deeper than 5 mm, and the mean depth of those (0 if none; over several clips pooled over the
+  colliding pairs, not a mean of per-clip means). The paper's "inside and the
   distance below 5 mm" is read as a 5 mm tolerance.
 - contact_f1: per frame and hand, "in contact" = some hand vertex within 5 mm of the surface
-  (signed distance < 5 mm), prediction vs ground truth; F1 over all (frame, hand) pairs.
+  (signed distance < 5 mm), prediction vs ground truth; F1 over all (frame, hand) pairs of a
+  clip (1 when neither has contact); over several clips, the mean of the clips' F1.
 - contact_dist (cm): mean over the ground truth's contact (frame, hand) pairs of the predicted
   hand's smallest distance to the surface (0 when touching or inside).
 Plausibility (no ground truth): hand penetration (mm, mean and 95th percentile of the deepest
@@ -91,15 +96,18 @@ def contact_flags(m: MotionGeometry, mm: float = CONTACT_MM) -> np.ndarray:
     return np.stack([d.min(1) < mm / 1000 for d in m.hand_sdf()], 1)
 
 
-def foot_sliding(joints: np.ndarray, height: float = 0.05) -> float:
+FOOT_HEIGHTS = np.array([0.08, 0.08, 0.04, 0.04])  # ankles, toes (OMOMO's H_ankle, H_toe), FOOT_JOINT_IDS' order
+
+
+def foot_sliding(joints: np.ndarray) -> float:
     """cm per frame (see module doc)."""
     f = joints[:, FOOT_JOINT_IDS]
     if len(f) < 2:
         return 0.0
-    h = f[1:, :, 2]
+    h = f[:-1, :, 2]
     v = np.linalg.norm(f[1:, :, :2] - f[:-1, :, :2], axis=-1)
-    w = np.clip(2 - 2 ** (np.maximum(h, 0) / height), 0, 1)
-    return float((v * w).mean() * 100)
+    w = np.where(h < FOOT_HEIGHTS, np.abs(2 - 2 ** (h / FOOT_HEIGHTS)), 0.0)
+    return float((v * w).sum(0).mean() / len(f) * 100)
 
 
 def paper_metrics(pred: MotionGeometry, true: MotionGeometry) -> dict[str, float]:
@@ -114,6 +122,8 @@ def paper_metrics(pred: MotionGeometry, true: MotionGeometry) -> dict[str, float
     coll = sd < -CONTACT_MM / 1000
     out["collision_pct"] = float(coll.mean() * 100)
     out["collision_depth"] = float((-sd[coll]).mean() * 100) if coll.any() else 0.0
+    out["collision_count"] = int(coll.sum())  # for pooling the depth over clips (evaluation.mean_rows)
+    out["collision_depth_total_cm"] = float((-sd[coll]).sum() * 100)
     pc, tc = contact_flags(pred), contact_flags(true)
     out["contact_f1"] = _f1(pc, tc)
     dmin = np.stack([np.maximum(d.min(1), 0) for d in pred.hand_sdf()], 1)  # (T, 2)

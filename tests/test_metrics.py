@@ -56,12 +56,25 @@ def test_collision_and_contact(cube):
 
 
 def test_foot_sliding():
+    """OMOMO's definition: weighted horizontal motion of ankles (below 8 cm) and toes (below 4 cm),
+    summed over the frames, divided by all frames, averaged over the four joints."""
     T = 5
     J = np.zeros((T, 55, 3))
     J[:, :, 0] = np.arange(T)[:, None] * 0.01  # 1 cm per frame
-    assert foot_sliding(J) == pytest.approx(1.0)
+    assert foot_sliding(J) == pytest.approx(4 / 5)  # 4 moves over 5 frames, weight 1 on the floor
     J[:, :, 2] = 0.1  # feet 10 cm up: no sliding counted
     assert foot_sliding(J) == 0.0
+    J[:, :, 2] = 0.06  # 6 cm: the ankles (7, 8) count with weight 2 - 2^(6/8), the toes (10, 11) not
+    assert foot_sliding(J) == pytest.approx(4 / 5 * (2 - 2 ** 0.75) * 2 / 4)
+
+
+def test_collision_depth_is_pooled_over_clips():
+    from diffgrasp_core.evaluation import mean_rows
+
+    rows = [{"collision_pct": 1.0, "collision_depth": 2.0, "collision_count": 10, "collision_depth_total_cm": 20.0},
+            {"collision_pct": 0.0, "collision_depth": 0.0, "collision_count": 0, "collision_depth_total_cm": 0.0}]
+    m = mean_rows(rows)
+    assert m["collision_depth"] == pytest.approx(2.0) and m["collision_pct"] == pytest.approx(0.5)
 
 
 def test_plausibility(cube):

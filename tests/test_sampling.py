@@ -458,3 +458,23 @@ def test_the_body_stands_where_the_model_put_it_whatever_its_origin(tiny_model, 
     pelvis_gap = np.abs(runs["free"][:, 0] - runs["other"][:, 0]).max()
     wrist_gap = np.abs(runs["free"][:, [20, 21]] - runs["other"][:, [20, 21]]).max()
     assert pelvis_gap < 0.01 and wrist_gap < 0.02, (pelvis_gap, wrist_gap)
+
+
+def test_prediction_is_scored_against_the_object_path_it_was_given(tiny_model):
+    """The simplified-input experiment gives the model a keyframed object path: its hands are
+    measured against that path, the ground truth's against its own (a ground-truth motion scored
+    against a path 1 m away loses every contact; against its own it matches itself)."""
+    from diffgrasp_core.api import cached_sdf, get_body
+    from diffgrasp_core.data.clips import read_dataset
+    from diffgrasp_core.evaluation import score_clip, test_clips
+    from diffgrasp_core.geometry import load_object
+
+    data = tiny_model.parent
+    c = test_clips(data, "train")[0]  # the fixture: a body carrying a box
+    g = load_object(read_dataset(data).object_path(c.object_id), name=c.object_id)
+    body = get_body(None, "neutral")
+    own = score_clip(body, c, g, cached_sdf(g), c.poses, c.transl, c.betas, 1.0)
+    far = score_clip(body, c, g, cached_sdf(g), c.poses, c.transl, c.betas, 1.0,
+                     object_path=(c.obj_rot, c.obj_transl + np.array([1.0, 0.0, 0.0], np.float32)))
+    assert own["contact_f1"] == 1.0 and own["hands_jpe"] < 1e-6
+    assert far["contact_f1"] == 0.0 and far["hands_jpe"] < 1e-6 and far["contact_dist"] > 50
