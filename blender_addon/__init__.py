@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import threading
 import time
+from pathlib import Path
 
 import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatVectorProperty, IntProperty, PointerProperty,
@@ -30,8 +31,13 @@ def _prefs(context):
 
 
 def _site_packages() -> str | None:
+    """The extension's own folder for its dependencies, per Python version (binary wheels of one
+    Python do not load in another, e.g. after a Blender upgrade)."""
+    import sys
+
     try:
-        return bpy.utils.extension_path_user(__package__, path="site-packages", create=True)
+        return bpy.utils.extension_path_user(__package__, path=f"site-packages-py{sys.version_info[0]}{sys.version_info[1]}",
+                                             create=True)
     except (ValueError, AttributeError, RuntimeError):  # not installed as an extension (tests, scripts)
         return None
 
@@ -366,13 +372,27 @@ class DIFFGRASP_OT_install_dependencies(bpy.types.Operator):
         if target is None:
             self.report({"ERROR"}, "the add-on is not installed as an extension: install the built zip first")
             return {"CANCELLED"}
-        pkgs = ["torch==2.13.0", "numpy<2", "scipy", "trimesh", "safetensors", "libigl==2.6.3"]
-        self.report({"INFO"}, f"installing {', '.join(pkgs)} into {target} (a few minutes)...")
-        r = subprocess.run([sys.executable, "-m", "pip", "install", "--target", target, "--upgrade", *pkgs,
-                            "--index-url", "https://download.pytorch.org/whl/cpu", "--extra-index-url",
-                            "https://pypi.org/simple"], capture_output=True, text=True)
+        import platform
+
+        import numpy
+
+        if platform.system() == "Darwin" and platform.machine() == "x86_64":
+            self.report({"ERROR"}, "PyTorch 2.13 has no build for Intel Macs: DiffGrasp needs an Apple-silicon Mac, "
+                                   "Linux or Windows (x86-64)")
+            return {"CANCELLED"}
+        # numpy pinned to the one Blender ships (pip --target resolves its own; scipy must match it)
+        pkgs = ["torch==2.13.0", f"numpy=={numpy.__version__}", "scipy", "trimesh", "safetensors", "libigl==2.6.3"]
+        log = Path(target).parent / "install_dependencies.log"
+        print(f"[DiffGrasp] installing {', '.join(pkgs)} into {target} (a few minutes; log: {log})", flush=True)
+        with open(log, "w") as f:
+            r = subprocess.run([sys.executable, "-m", "pip", "install", "--disable-pip-version-check", "--target", target,
+                                "--upgrade", *pkgs, "--index-url", "https://download.pytorch.org/whl/cpu",
+                                "--extra-index-url", "https://pypi.org/simple"], stdout=f, stderr=subprocess.STDOUT, text=True)
         if r.returncode != 0:
-            self.report({"ERROR"}, "pip failed: " + (r.stderr.strip().splitlines() or ["(no output)"])[-1])
+            lines = log.read_text(errors="replace").splitlines()
+            err = [ln for ln in lines if ln.startswith("ERROR")] or lines or ["(no output)"]
+            hint = " (Blender's Python has no pip: run its python -m ensurepip)" if "No module named pip" in "\n".join(lines) else ""
+            self.report({"ERROR"}, f"pip failed: {err[-1][:200]}{hint}; the whole log: {log}")
             return {"CANCELLED"}
         core_bridge.user_site(target)
         status = core_bridge.dependency_status()
@@ -449,6 +469,7 @@ def register():
 
 
 def unregister():
+    core_bridge.drop_user_site(_site_packages())
     del bpy.types.Scene.diffgrasp
     for cls in reversed(classes):
         bpy.utils.unregister_class(cls)

@@ -22,13 +22,25 @@ def user_site(path: str | None) -> None:
         sys.path.insert(0, path)
 
 
+def drop_user_site(path: str | None) -> None:
+    """Undo user_site (the add-on is disabled or removed)."""
+    while path and path in sys.path:
+        sys.path.remove(path)
+
+
 def core():
     """The diffgrasp_core package: the copy bundled in the extension, else an installed one."""
-    try:
-        import torch  # noqa: F401
-    except ImportError as e:
-        raise MissingDependencies("PyTorch is not installed in Blender's Python: use Install Dependencies in the "
-                                  "DiffGrasp panel or the add-on preferences") from e
+    for mod in ("torch", "scipy", "trimesh", "igl", "safetensors"):
+        what = "PyTorch" if mod == "torch" else mod
+        try:
+            importlib.import_module(mod)
+        except ImportError as e:
+            raise MissingDependencies(f"{what} is not installed in Blender's Python: use Install Dependencies in the "
+                                      "DiffGrasp panel or the add-on preferences") from e
+        except Exception as e:  # e.g. OSError where a binary library fails to load (Windows DLLs)
+            raise MissingDependencies(f"{what} is installed but does not load ({type(e).__name__}: "
+                                      f"{(str(e).splitlines() or [''])[0][:120]}): reinstall it with Install "
+                                      "Dependencies") from e
     from types import SimpleNamespace
 
     name = f"{__package__}.diffgrasp_core" if (HERE / "diffgrasp_core" / "__init__.py").is_file() else "diffgrasp_core"
