@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 import os
 import tempfile
 import threading
@@ -199,8 +200,8 @@ def _finite(a, what: str) -> np.ndarray:
 
 def object_track(req: GraspRequest) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The object's poses at every request frame: (frames (T,), R (T, 3, 3), t (T, 3))."""
-    fps = req.fps
-    if not isinstance(fps, (int, float)) or not math.isfinite(fps) or fps <= 0:
+    fps = req.fps.item() if isinstance(req.fps, np.ndarray) and req.fps.ndim == 0 else req.fps  # e.g. an .npz field
+    if isinstance(fps, bool) or not isinstance(fps, numbers.Real) or not math.isfinite(fps) or fps <= 0:
         raise RequestError(f"fps must be a positive number, got {fps!r}")
     if (req.matrices is None) == (req.keyframes is None):
         raise RequestError("give the object's motion as either matrices or keyframes (exactly one)")
@@ -249,6 +250,9 @@ def object_track(req: GraspRequest) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     Rk = quaternion_to_matrix(torch.as_tensor(q)).numpy()
     frames = np.arange(int(math.ceil(fr[0] - 1e-9)), int(math.floor(fr[-1] + 1e-9)) + 1)
+    if len(frames) < 2:
+        raise RequestError(f"the keyframes (frames {fr[0]:g} to {fr[-1]:g}) span fewer than two whole frames: "
+                           "the motion needs at least two")
     R, t = interpolate_poses(Rk, np.array(loc), fr, frames.astype(np.float64))
     return frames, R, t
 
@@ -383,11 +387,16 @@ def sampler_config(req: GraspRequest, model: LoadedModel | None = None) -> Sampl
     thr = ((model.config.get("guidance") or {}).get("contact_threshold") if model is not None else None)
     if thr is not None:
         kw["guide_contact_threshold"] = float(thr)
-    kw.update(req.options)
+    if req.options is not None and not isinstance(req.options, dict):
+        raise RequestError(f"options must be a dict of sampler settings, got {type(req.options).__name__}")
+    kw.update(req.options or {})
     if req.steps is not None:
-        if not 1 <= int(req.steps) <= 1000:
-            raise RequestError(f"steps must be in 1..1000, got {req.steps}")
-        kw["steps"] = int(req.steps)
+        kw["steps"] = req.steps
+    if "steps" in kw:  # the same check for steps given directly or as an option
+        s = kw["steps"]
+        if isinstance(s, bool) or not isinstance(s, numbers.Integral) or not 1 <= int(s) <= 1000:
+            raise RequestError(f"steps must be an integer in 1..1000, got {s!r}")
+        kw["steps"] = int(s)
     kw["guidance"] = bool(req.guidance) and kw.get("guidance", True)
     try:
         return cfg.replace(**kw)
@@ -413,7 +422,7 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
             progress(float(frac), stage)
 
     report(0.0, "preparing")
-    if not isinstance(req.samples, int) or not 1 <= req.samples <= 64:
+    if isinstance(req.samples, bool) or not isinstance(req.samples, numbers.Integral) or not 1 <= req.samples <= 64:
         raise RequestError(f"samples must be an integer in 1..64, got {req.samples!r}")
     sampler_config(req)  # option errors before any work
     hand = _hand(req.hand)
@@ -427,7 +436,7 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
     if gender not in GENDER_INDEX:
         raise RequestError(f"unknown gender {req.gender!r}: use neutral, male or female")
     betas = np.zeros(10, np.float32)
-    b = _finite(req.betas, "betas").reshape(-1) if len(req.betas) else np.zeros(0)
+    b = _finite(req.betas, "betas").reshape(-1) if req.betas is not None and len(req.betas) else np.zeros(0)
     if len(b) > 10:
         raise RequestError(f"at most 10 betas, got {len(b)}")
     betas[: len(b)] = b

@@ -86,7 +86,8 @@ class ObjectGeometry:
     def exact_sdf(self, points: np.ndarray, sign: np.ndarray | None = None) -> np.ndarray:
         """(N, 3) object-frame points -> (N,) exact signed distance (negative inside): the
         distance to the nearest triangle, the sign from the generalised winding number, which is
-        right for open and non-manifold meshes too (inside = winding number > 0.5). ``sign``
+        right for open and non-manifold meshes too (inside = |winding number| > 0.5, so also with
+        inverted normals). ``sign``
         (N,) of -1 / +1 where the sign is already known for certain (0: unknown) skips the
         winding number there (its cost is most of this function's)."""
         import igl
@@ -102,7 +103,7 @@ class ObjectGeometry:
         unknown = sign == 0
         if unknown.any():
             w = igl.fast_winding_number(self.vertices, self.faces, np.ascontiguousarray(P[unknown]))
-            sign[unknown] = np.where(w > 0.5, -1.0, 1.0)
+            sign[unknown] = np.where(np.abs(w) > 0.5, -1.0, 1.0)  # |w|: inside also with inverted normals
         return sign * d
 
     def sdf_grid(self, resolution: int = 64, padding: float = 0.05) -> SDFGrid:
@@ -133,7 +134,9 @@ def cached_sdf(geom: "ObjectGeometry", resolution: int = 64, cache_dir: str | Pa
     disk, at ``file`` if given (the generator keeps its grids next to its meshes) or in
     ``cache_dir`` (default :func:`default_cache_dir`). Files are written atomically, so processes
     sharing a cache never read half a file; a read-only cache is only slower."""
-    key = hashlib.sha1(geom.vertices.tobytes() + geom.faces.tobytes() + str(resolution).encode()).hexdigest()[:20]
+    # "abs-winding": grids made since the sign counts |winding number| (inverted normals), session 10
+    key = hashlib.sha1(geom.vertices.tobytes() + geom.faces.tobytes() + str(resolution).encode()
+                       + b"abs-winding").hexdigest()[:20]
     if key in _SDF_MEMORY:
         return _SDF_MEMORY[key]
     f = Path(file) if file else (Path(cache_dir) if cache_dir else default_cache_dir()) / f"sdf_{key}.npz"
@@ -168,6 +171,11 @@ def object_from_arrays(vertices, faces, name: str = "object", n_surface: int = 4
         raise GeometryError(f"object {name!r}: vertices contain NaN or infinity")
     if f.min() < 0 or f.max() >= len(v):
         raise GeometryError(f"object {name!r}: face indices out of range for {len(v)} vertices")
+    used = np.unique(f)
+    if len(used) < len(v):  # loose vertices (no face) would stretch the size check and the SDF grid
+        remap = np.full(len(v), -1, np.int64)
+        remap[used] = np.arange(len(used))
+        v, f = v[used], remap[f]
     mesh = trimesh.Trimesh(v, f, process=False)
     area = float(mesh.area)
     if area <= 1e-10:

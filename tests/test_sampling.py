@@ -166,6 +166,13 @@ BAD = [
     (dict(options={"no_such_option": 1}), "unknown sampler option"),
     (dict(gender="robot"), "unknown gender"),
     (dict(fps=-1.0), "fps must be"),
+    (dict(keyframes=[{"frame": 10.2, "location": [0, -0.4, 0.8], "rotation_quaternion": [1, 0, 0, 0]},
+                     {"frame": 10.8, "location": [0, -0.4, 1.0], "rotation_quaternion": [1, 0, 0, 0]}]),
+     "fewer than two whole frames"),
+    (dict(options={"steps": 0}), "steps must be an integer in 1..1000"),
+    (dict(options={"steps": 5000}), "steps must be an integer in 1..1000"),
+    (dict(steps=5000), "steps must be an integer in 1..1000"),
+    (dict(options=["steps", 10]), "options must be a dict"),
 ]
 
 
@@ -173,6 +180,22 @@ BAD = [
 def test_bad_requests_fail_clearly(tiny_model, box, change, message):
     with pytest.raises(RequestError, match=message):
         generate(request(tiny_model, box, **change))
+
+
+def test_numpy_scalars_inverted_normals_and_loose_vertices_are_fine(tiny_model, box):
+    """fps and samples from numpy (e.g. an .npz's mocap_frame_rate), a mesh with its faces turned
+    inside out, and a loose vertex far away (no face uses it) are all taken as meant."""
+    from diffgrasp_core.geometry import object_from_arrays
+
+    v, f = box
+    inside = np.zeros((1, 3))
+    assert object_from_arrays(v, f[:, ::-1]).exact_sdf(inside)[0] < 0  # inverted normals: still inside
+    assert object_from_arrays(v, f).exact_sdf(inside)[0] < 0
+    far = np.vstack([v, [[4.0, 4.0, 4.0]]])  # would read as a 4 m object (and stretch the SDF grid)
+    g = object_from_arrays(far, f)
+    assert len(g.vertices) == len(v) and np.ptp(g.vertices, 0).max() < 0.2
+    m = generate(request(tiny_model, box, fps=np.float32(15.0), samples=np.int64(1), options={"steps": 5}))
+    assert m.fps == 15.0 and np.isfinite(m.poses).all()
 
 
 def test_object_scale_errors_name_the_scale(tiny_model, box):
