@@ -427,7 +427,7 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
     sampler_config(req)  # option errors before any work
     hand = _hand(req.hand)
     frames, R, t = object_track(req)
-    g = _object_geometry(req)
+    g, R, t, origin_shift = _recentred(_object_geometry(req), R, t)
     moving = _moving_mask(R, t)
     if not moving.any():
         raise RequestError("the object never moves in this clip: there is nothing to grasp "
@@ -534,11 +534,33 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
     if sup < 0.9:
         best.warnings.append(f"no hand holds the object in {100 * (1 - sup):.0f}% of the frames where it moves or is "
                              "lifted: try another seed, or more candidates (samples; the best-ranked is returned)")
+    if origin_shift is not None:  # back to the user's own object frame
+        for m in motions:
+            m.object_poses = m.object_poses.copy()
+            m.object_poses[:, :3, 3] -= m.object_poses[:, :3, :3] @ origin_shift
     timings["total"] = time.perf_counter() - t_start
     best.timings = timings
     best.alternatives = motions[1:]
     report(1.0, "done")
     return best
+
+
+def _recentred(g: ObjectGeometry, R: np.ndarray, t: np.ndarray):
+    """A mesh whose origin lies far outside it (common in Blender after applying transforms, or
+    for imported meshes) is re-expressed about its base centre (the training objects' origin:
+    bounding-box centre in x, y, its lowest z), with the poses moved to match, so the network's
+    object input (which includes the origin's position) stays in the range it was trained on.
+    The world motion of the mesh is unchanged. Returns (geometry, R, t, shift or None)."""
+    import dataclasses
+
+    lo, hi = g.vertices.min(0), g.vertices.max(0)
+    margin = max(0.02, 0.25 * float((hi - lo).max()))
+    if np.all(lo - margin <= 0.0) and np.all(hi + margin >= 0.0):
+        return g, R, t, None
+    c0 = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
+    g2 = dataclasses.replace(g, vertices=g.vertices - c0, surface_points=g.surface_points - c0,
+                             centroid=g.centroid - c0, _tree=None, _sdf=None)
+    return g2, R, t + R @ c0, c0
 
 
 def _hand(hand) -> str:

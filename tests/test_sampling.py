@@ -501,3 +501,23 @@ def test_prediction_is_scored_against_the_object_path_it_was_given(tiny_model):
                      object_path=(c.obj_rot, c.obj_transl + np.array([1.0, 0.0, 0.0], np.float32)))
     assert own["contact_f1"] == 1.0 and own["hands_jpe"] < 1e-6
     assert far["contact_f1"] == 0.0 and far["hands_jpe"] < 1e-6 and far["contact_dist"] > 50
+
+
+def test_a_mesh_far_from_its_origin_is_grasped_as_the_same_mesh(tiny_model, box):
+    """The same world motion of the same mesh, once with its origin at its base and once with the
+    origin 1.2 m away (as after Blender's Apply Transforms): the same body motion, and the output
+    object poses are the user's own."""
+    v, f = box
+    v_base = v + [0.0, 0.0, 0.06]  # origin at the base centre, as the training objects
+    off = np.array([0.6, -0.5, -0.9])
+    frames, R, t = object_track(GraspRequest(fps=15.0, keyframes=lift_keys()))
+    M = np.tile(np.eye(4), (len(frames), 1, 1))
+    M[:, :3, :3], M[:, :3, 3] = R, t
+    M_far = M.copy()
+    M_far[:, :3, 3] = t - np.einsum("tij,j->ti", R, off)  # world = R (v_base + off) + t_far = R v_base + t
+    start = (0.1, -0.95, math.pi / 2)
+    a = generate(GraspRequest(fps=15.0, matrices=M, vertices=v_base, faces=f, model=str(tiny_model), seed=5, start=start))
+    b = generate(GraspRequest(fps=15.0, matrices=M_far, vertices=v_base + off, faces=f, model=str(tiny_model), seed=5,
+                              start=start))
+    assert np.abs(a.trans - b.trans).max() < 2e-3 and np.abs(a.poses - b.poses).max() < 2e-2
+    assert np.allclose(b.object_poses, M_far, atol=1e-5) and np.allclose(a.object_poses, M, atol=1e-5)
