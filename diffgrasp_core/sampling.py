@@ -13,6 +13,7 @@ Each candidate (a batch row, with its own seed) follows its own chain of windows
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import threading
 import time
@@ -178,10 +179,16 @@ def training_rest_pelvis(config: dict):
     if rp is not None:
         return torch.tensor(rp["at_zero"], dtype=torch.float64), torch.tensor(rp["dirs"], dtype=torch.float64)
     if (config.get("train") or {}).get("body") is None:
-        from .body.model import BUNDLED_BODY_DIR, load_body_model
-
-        return rest_pelvis_params(load_body_model(BUNDLED_BODY_DIR))
+        return _free_body_rest_pelvis()
     return None
+
+
+@functools.lru_cache(maxsize=1)
+def _free_body_rest_pelvis():
+    """The free body's, read once per process (not on every request of an older model)."""
+    from .body.model import BUNDLED_BODY_DIR, load_body_model
+
+    return rest_pelvis_params(load_body_model(BUNDLED_BODY_DIR))
 
 
 def rest_pelvis_params(body: BodyModel):
