@@ -360,35 +360,40 @@ class DIFFGRASP_OT_install_dependencies(bpy.types.Operator):
     bl_idname = "diffgrasp.install_dependencies"
     bl_label = "Install Dependencies"
 
-    def execute(self, context):
-        import subprocess
+    _timer = None
+    _proc = None
+    running = False  # one pip at a time (the panel still shows the button while it runs)
+
+    def _plan(self):
+        """(pip command, log path, target folder), or None after reporting why not."""
+        import platform
         import sys
+
+        import numpy
 
         if not bpy.app.online_access:
             self.report({"ERROR"}, "Blender is set to offline (Preferences > System > Network): allow online access, "
                                    "or install an offline build of the extension with bundled wheels")
-            return {"CANCELLED"}
+            return None
         target = _site_packages()
         if target is None:
             self.report({"ERROR"}, "the add-on is not installed as an extension: install the built zip first")
-            return {"CANCELLED"}
-        import platform
-
-        import numpy
-
+            return None
         if platform.system() == "Darwin" and platform.machine() == "x86_64":
             self.report({"ERROR"}, "PyTorch 2.13 has no build for Intel Macs: DiffGrasp needs an Apple-silicon Mac, "
                                    "Linux or Windows (x86-64)")
-            return {"CANCELLED"}
+            return None
         # numpy pinned to the one Blender ships (pip --target resolves its own; scipy must match it)
         pkgs = ["torch==2.13.0", f"numpy=={numpy.__version__}", "scipy", "trimesh", "safetensors", "libigl==2.6.3"]
         log = Path(target).parent / "install_dependencies.log"
+        cmd = [sys.executable, "-m", "pip", "install", "--disable-pip-version-check", "--target", target,
+               "--upgrade", *pkgs, "--index-url", "https://download.pytorch.org/whl/cpu",
+               "--extra-index-url", "https://pypi.org/simple"]
         print(f"[DiffGrasp] installing {', '.join(pkgs)} into {target} (a few minutes; log: {log})", flush=True)
-        with open(log, "w") as f:
-            r = subprocess.run([sys.executable, "-m", "pip", "install", "--disable-pip-version-check", "--target", target,
-                                "--upgrade", *pkgs, "--index-url", "https://download.pytorch.org/whl/cpu",
-                                "--extra-index-url", "https://pypi.org/simple"], stdout=f, stderr=subprocess.STDOUT, text=True)
-        if r.returncode != 0:
+        return cmd, log, target
+
+    def _done(self, returncode, log, target):
+        if returncode != 0:
             lines = log.read_text(errors="replace").splitlines()
             err = [ln for ln in lines if ln.startswith("ERROR")] or lines or ["(no output)"]
             hint = " (Blender's Python has no pip: run its python -m ensurepip)" if "No module named pip" in "\n".join(lines) else ""
@@ -401,6 +406,76 @@ class DIFFGRASP_OT_install_dependencies(bpy.types.Operator):
             return {"CANCELLED"}
         self.report({"INFO"}, "DiffGrasp dependencies installed")
         return {"FINISHED"}
+
+    def execute(self, context):  # blocking: background mode and scripts
+        import subprocess
+
+        plan = self._plan()
+        if plan is None:
+            return {"CANCELLED"}
+        cmd, log, target = plan
+        with open(log, "w") as f:
+            r = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, text=True)
+        return self._done(r.returncode, log, target)
+
+    # interactive: pip runs as a child process, Blender stays responsive; Esc stops it
+    def invoke(self, context, event):
+        import subprocess
+
+        if bpy.app.background:
+            return self.execute(context)
+        if DIFFGRASP_OT_install_dependencies.running:
+            self.report({"WARNING"}, "DiffGrasp: the dependencies are being installed already (see the status bar)")
+            return {"CANCELLED"}
+        plan = self._plan()
+        if plan is None:
+            return {"CANCELLED"}
+        self._cmd, self._log, self._target = plan
+        self._logf = open(self._log, "w")
+        try:
+            self._proc = subprocess.Popen(self._cmd, stdout=self._logf, stderr=subprocess.STDOUT, text=True)
+        except OSError as e:
+            self._logf.close()
+            self.report({"ERROR"}, f"could not start pip: {e}")
+            return {"CANCELLED"}
+        self._t0 = time.time()
+        DIFFGRASP_OT_install_dependencies.running = True
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.5, window=context.window)
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def _stop(self, context):
+        if self._timer is not None:
+            context.window_manager.event_timer_remove(self._timer)
+            self._timer = None
+        self._logf.close()
+        DIFFGRASP_OT_install_dependencies.running = False
+        context.workspace.status_text_set(None)
+
+    def modal(self, context, event):
+        if event.type == "ESC" and event.value == "PRESS":
+            self._proc.terminate()
+            self._proc.wait()
+            self._stop(context)
+            self.report({"WARNING"}, f"DiffGrasp: installation stopped (partly installed files stay in {self._target}; "
+                                     "run Install Dependencies again to finish)")
+            return {"CANCELLED"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        rc = self._proc.poll()
+        if rc is None:
+            last = ""
+            try:
+                lines = self._log.read_text(errors="replace").splitlines()
+                last = lines[-1][:80] if lines else ""
+            except OSError:
+                pass
+            context.workspace.status_text_set(f"DiffGrasp: installing dependencies, {time.time() - self._t0:.0f} s "
+                                              f"(Esc stops) {last}")
+            return {"RUNNING_MODAL"}
+        self._stop(context)
+        return self._done(rc, self._log, self._target)
 
 
 class DIFFGRASP_PT_panel(bpy.types.Panel):

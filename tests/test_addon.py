@@ -196,12 +196,20 @@ def test_addon_enables_without_torch_and_says_so(tmp_path):
         "    bpy.ops.diffgrasp.generate_grasp()\n"
         "    print('NOERROR')\n"
         "except RuntimeError as e:\n"
-        "    print('ERROR', str(e).strip().splitlines()[-1])\n")
+        "    print('ERROR', str(e).strip().splitlines()[-1])\n"
+        "assert not bpy.app.online_access\n"
+        "try:\n"
+        "    bpy.ops.diffgrasp.install_dependencies('INVOKE_DEFAULT')\n"
+        "    print('INSTALLED')\n"
+        "except RuntimeError as e:\n"
+        "    print('INSTALLERR', str(e).strip().splitlines()[-1])\n")
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"), TMPDIR=str(tmp_path))
     r = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     assert "STATUS PyTorch is not installed" in r.stdout and "Install Dependencies" in r.stdout
     assert "ERROR" in r.stdout and "PyTorch is not installed" in r.stdout.split("ERROR")[-1]
+    # Install Dependencies (invoked as from the panel) with Blender offline: refused, saying how
+    assert "INSTALLERR" in r.stdout and "offline" in r.stdout.split("INSTALLERR")[-1]
 
 
 BUNDLED = REPO / "models" / "diffgrasp_small" / "config.json"
