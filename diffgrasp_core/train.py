@@ -179,10 +179,10 @@ def train(cfg: TrainConfig, progress=print) -> Path:
     if rank == 0 and ws > 1:
         torch.distributed.barrier()
 
-    body = load_body_model(cfg.body).to(device)
     from .sampling import rest_pelvis_params
 
-    rest_pelvis = {k: v.tolist() for k, v in zip(("at_zero", "dirs"), rest_pelvis_params(body.cpu()))}
+    body = load_body_model(cfg.body)  # on the CPU for the rest pelvis (recorded in the config), then moved
+    rest_pelvis = {k: v.tolist() for k, v in zip(("at_zero", "dirs"), rest_pelvis_params(body))}
     body = body.to(device)
     task = None
     over = dict(cfg.net_overrides or {})
