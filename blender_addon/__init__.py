@@ -245,7 +245,8 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
             self.report({"WARNING"}, w)
         m = motion.metrics
         self.report({"INFO"}, f"DiffGrasp: {rig.name}, {len(motion.frames)} frames in {motion.timings['total']:.1f} s; "
-                              f"support {m['support_ratio']:.2f}, penetration p95 {m['hand_penetration_p95_mm']:.1f} mm")
+                              f"held {100 * m.get('hold_ratio', 1.0):.0f}% of the frames that need a hand, "
+                              f"penetration p95 {m['hand_penetration_p95_mm']:.1f} mm")
         return rig
 
     def _fail(self, e) -> set:

@@ -29,7 +29,7 @@ from .checkpoint import CheckpointError, LoadedModel, load_model
 from .geometry import GeometryError, ObjectGeometry, SDFGrid, cached_sdf, load_object, object_from_arrays
 from .data.clips import _slerp
 from .guidance import check_cancel
-from .metrics import moving_frames
+from .metrics import HELD_RATIO_OK, moving_frames
 from .representation import CanonicalFrame, GENDER_INDEX
 from .rotations import (matrix_to_axis_angle, matrix_to_quaternion, quaternion_to_matrix)
 from . import grasp_lock
@@ -503,7 +503,7 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
         report(0.9, "grasp lock")
         t1 = time.perf_counter()
         plans = grasp_lock.lock_result(scene, res, cancel, settle_gap=cfg.lock_settle, support=cfg.lock_support,
-                                           lean=cfg.lock_lean)
+                                           lean=cfg.lock_lean, close_fingers=cfg.lock_close)
         timings["lock"] = time.perf_counter() - t1
     report(0.9, "ranking")
     t1 = time.perf_counter()
@@ -530,7 +530,12 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
         best.warnings.append(f"the {hand} hand was asked for, but no candidate of {len(seeds)} holds the object with "
                              f"it alone in most of the frames where it moves or is lifted (it holds too little, or "
                              f"the other hand also holds in more than {OTHER_HAND_SHARE:.0%} of them): {how}")
+    hold = best.metrics.get("hold_ratio", 1.0)
     sup = best.metrics.get("support_ratio", 1.0)
+    if hold < HELD_RATIO_OK and sup >= 0.9:
+        best.warnings.append(f"the hands touch the object but do not hold it (no opposing grip and no palm under it) "
+                             f"in {100 * (1 - hold):.0f}% of the frames where it moves or is lifted: try another "
+                             "seed, or more candidates (samples; the best-ranked is returned)")
     if sup < 0.9:
         best.warnings.append(f"no hand holds the object in {100 * (1 - sup):.0f}% of the frames where it moves or is "
                              "lifted: try another seed, or more candidates (samples; the best-ranked is returned)")
@@ -572,13 +577,16 @@ def _hand(hand) -> str:
 
 
 def rank_candidates(scores: list[dict], hand: str = "auto") -> tuple[list[int], bool]:
-    """Candidate indices best first by quick_scores' score; for hand "left"/"right", those that
+    """Candidate indices best first by quick_scores' score, those that hold (held ratio of the hold
+    measure at least HELD_RATIO_OK) before those that do not; for hand "left"/"right", those that
     hold with that hand alone come first (in at least half of the frames to hold, the other hand
     in at most OTHER_HAND_SHARE of them: no hand-over). Also says whether the best misses the
     choice. A candidate without frames to hold (shares None) follows any choice."""
     hand = _hand(hand)
+    # a candidate that does not hold (the hold measure) never ranks before one that does
+    loose = [sc.get("hold_ratio", 1.0) < HELD_RATIO_OK for sc in scores]
     if hand == "auto":
-        return sorted(range(len(scores)), key=lambda i: scores[i]["score"]), False
+        return sorted(range(len(scores)), key=lambda i: (loose[i], scores[i]["score"])), False
     mine, other = ("held_left", "held_right") if hand == "left" else ("held_right", "held_left")
 
     def follows(sc):
@@ -587,7 +595,7 @@ def rank_candidates(scores: list[dict], hand: str = "auto") -> tuple[list[int], 
         return sc[mine] >= 0.5 and sc[mine] > sc[other] and sc[other] <= OTHER_HAND_SHARE
 
     wrong = [not follows(sc) for sc in scores]
-    order = sorted(range(len(scores)), key=lambda i: (wrong[i], scores[i]["score"]))
+    order = sorted(range(len(scores)), key=lambda i: (wrong[i], loose[i], scores[i]["score"]))
     return order, wrong[order[0]]
 
 
@@ -648,8 +656,10 @@ def motion_geometry(body: BodyModel, poses: np.ndarray, trans: np.ndarray, betas
             V.append(out.vertices.numpy())
             J.append(out.joints.numpy())
     hands = (body.vertex_set("left_hand").numpy(), body.vertex_set("right_hand").numpy())
+    from .body.hand_parts import hand_parts
+
     m = MotionGeometry(np.concatenate(J), np.concatenate(V), hands, geom, np.asarray(obj_rot), np.asarray(obj_transl),
-                       fps=fps)
+                       fps=fps, hand_parts=hand_parts(body))
     m.grid = grid
     return m
 

@@ -181,7 +181,8 @@ def _request_from_args(args):
         sampler=getattr(args, "sampler", "fast"), steps=getattr(args, "steps", None),
         guidance=not getattr(args, "no_guidance", False), samples=getattr(args, "samples", 1),
         seed=getattr(args, "seed", 0), method=getattr(args, "method", "diffgrasp"), hand=getattr(args, "hand", "auto"),
-        options={"lock": False} if getattr(args, "no_lock", False) else {})
+        options={**({"lock": False} if getattr(args, "no_lock", False) else {}),
+                 **({"lock_close": False} if getattr(args, "no_close", False) else {})})
 
 
 def _check_writable(out: Path) -> None:
@@ -342,6 +343,9 @@ def build_parser() -> argparse.ArgumentParser:
     ge.add_argument("--no-lock", action="store_true",
                     help="leave held hands as sampled (by default they are locked to the object: no sliding; "
                          "the torso leans where the arm alone cannot reach)")
+    ge.add_argument("--no-close", action="store_true",
+                    help="keep the network's fingers on a held object (by default a hand that does not hold it, "
+                         "by opposing contacts or a palm under it, is closed on it first)")
     ge.add_argument("--samples", type=int, default=1, help="candidates, ranked by plausibility (best -> OUT.npz)")
     ge.add_argument("--hand", type=str.lower, choices=["auto", "left", "right"], default="auto",
                     help="the hand to grasp with: the body stands with the object on that side and candidates "

@@ -44,7 +44,7 @@ from .body import smplx_format as fmt
 from .body.model import BodyModel
 from .data.clips import _slerp
 from .guidance import check_cancel
-from .metrics import moving_frames
+from .metrics import grid_normals, moving_frames
 from .rotations import axis_angle_to_matrix, matrix_to_quaternion, quaternion_to_matrix
 
 J = fmt.JOINT_INDEX
@@ -127,13 +127,18 @@ class LockPlan:
 
 def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
          obj_transl: torch.Tensor, sdf, contact_ids: dict, on_m: float = 0.01, gap: int = 2, min_len: int = 3,
-         ramp: int = 4, depen: bool = True, settle_gap: float | None = 0.001, support: int = 15) -> LockPlan:
+         ramp: int = 4, depen: bool = True, settle_gap: float | None = 0.001, support: int = 15,
+         close=None) -> LockPlan:
     """The lock plan of one motion: rotmats (T, 55, 3, 3), transl (T, 3), the object's poses
     (T, 3, 3), (T, 3) and SDF grid (object frame); ``contact_ids`` {hand: vertex ids v_s}.
     ``depen``: an anchor hand that still sinks into the object is moved out (``depenetrate``);
     ``settle_gap``: one that hovers (nearest vertex farther than that) is moved onto the surface
     (``settle``; None: left hovering); ``support``: frames (at most, from each end) a hold is
-    extended over where the object moves with no hand on it (``extend_to_support``; 0: not)."""
+    extended over where the object moves with no hand on it (``extend_to_support``; 0: not).
+    ``close(h, first, last, anchor, rel_rot, rel_pos, fingers, other)``
+    (``finger_closure.plan_closer``) replaces each segment's anchor hand (fingers (15, 3, 3)) by a
+    closed, holding one, (rel_rot, rel_pos, fingers), or keeps it (None); ``other`` is the other
+    hand's object-frame vertices at the anchor frame where it is on the object all along, else None."""
     T = rotmats.shape[0]
     b = betas.reshape(1, -1).float()
     hand_sets = {0: body.vertex_set("left_hand"), 1: body.vertex_set("right_hand")}
@@ -156,12 +161,16 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
         if support > 0:  # only a moving object needs a hand (a still one may rest on a higher surface)
             held = extend_to_support(near, moving_frames(Rt.double().numpy(), tt.double().numpy()), support)
         rest = body.rest_joints(b)[0]
+        holding = (_holding(body, getattr(close, "normal_fn", None) or grid_normals(sdf), locals_, ds, hand_sets, Rt)
+                   if close is not None else None)
         for h in (0, 1):
             out, local, d = outs[h], locals_[h], ds[h]
             nh = len(hand_sets[h])
             deepest = (-d[:, :nh].min(1).values).clamp_min(0).numpy()
             fit = d[:, nh:].abs().clamp_max(0.02).mean(1).numpy()
             score = 2 * deepest + fit
+            if holding is not None:  # frames where this hand holds (alone or with the other) anchor first
+                score = score + 1.0 * ~holding[h]
             rr, rp = _wrist_in_object(out, h, Rt, tt)
             ff = rotmats[:, FINGERS[h]].numpy()
 
@@ -208,11 +217,42 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
             nearest = dist.argmin(1)
             dn = dist[frames, nearest]
             weight[:, h] = np.clip(1 - dn / (ramp + 1), 0, 1)
-            kk = np.asarray(centres)[nearest]
-            rel_rot[:, h] = rr[kk]
-            rel_pos[:, h] = rp[kk] + np.asarray(shifts)[nearest]
-            fingers[:, h] = ff[kk]
+            a_rot = np.stack([rr[k] for k in centres])
+            a_pos = np.stack([rp[k] + sh for k, sh in zip(centres, shifts)])
+            a_fing = np.stack([ff[k] for k in centres])
+            if close is not None:
+                o = 1 - h
+                for s_i, (a, z, k) in enumerate(segs[h]):
+                    # the other hand counts only where it holds all along (not in a hand-over)
+                    both = near[k, o] and near[a:z + 1, o].mean() > 0.9
+                    other = locals_[o][k, :len(hand_sets[o])].double().numpy() if both else None
+                    got = close(h, a, z, k, a_rot[s_i], a_pos[s_i], a_fing[s_i], other)
+                    if got is not None:
+                        a_rot[s_i], a_pos[s_i], a_fing[s_i] = got
+            rel_rot[:, h] = a_rot[nearest]
+            rel_pos[:, h] = a_pos[nearest]
+            fingers[:, h] = a_fing[nearest]
     return LockPlan(weight, rel_rot, rel_pos, fingers, segs)
+
+
+def _holding(body, nf, locals_, ds, hand_sets, Rt) -> dict:
+    """{hand: (T,) bool} frames where that hand holds the object by the hold measure
+    (``metrics.hold_frames`` with the normals ``nf``), alone or with the other hand."""
+    from .body.hand_parts import hand_parts
+    from .metrics import hold_frames
+
+    labels = hand_parts(body)
+    sds = [ds[h][:, :len(hand_sets[h])].numpy() for h in (0, 1)]
+    locs = [locals_[h][:, :len(hand_sets[h])].double().numpy() for h in (0, 1)]
+    R = Rt.double().numpy()
+    both = hold_frames(sds, locs, labels, R, nf)
+    out = {}
+    for h in (0, 1):
+        alone = [sds[0], sds[1]]
+        alone[1 - h] = np.ones_like(alone[1 - h])
+        hf = hold_frames(alone, locs, labels, R, nf)
+        out[h] = hf["held"] | (both["held"] & both["touching"][:, h].any(1))
+    return out
 
 
 def _wrist_in_object(out, h: int, R: torch.Tensor, t: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -572,14 +612,20 @@ def lock(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
 
 
 def lock_result(scene, res, cancel=None, settle_gap: float | None = 0.001, support: int = 15,
-                lean: bool = True) -> list[LockPlan]:
+                lean: bool = True, close_fingers: bool = True) -> list[LockPlan]:
     """Lock every candidate of a sampling result (``sampling.SampleResult``, 15 Hz) in place;
-    returns each candidate's plan (for the request's frames)."""
+    returns each candidate's plan (for the request's frames). ``close_fingers``: each held
+    segment's hand is closed on the object with opposition first (``finger_closure``)."""
     plans = []
+    closer = None
+    if close_fingers:
+        from .finger_closure import plan_closer
+
+        closer = plan_closer(scene)
     for i in range(res.rotmats.shape[0]):
         check_cancel(cancel)
         lp = plan(scene.body, scene.betas, res.rotmats[i], res.transl[i], scene.obj_rot, scene.obj_transl, scene.sdf,
-                  scene.hand_ids, settle_gap=settle_gap, support=support)
+                  scene.hand_ids, settle_gap=settle_gap, support=support, close=closer)
         res.rotmats[i], _ = lock(scene.body, scene.betas, res.rotmats[i], res.transl[i], scene.obj_rot,
                                  scene.obj_transl, scene.sdf, lp, lean=lean)
         plans.append(lp)

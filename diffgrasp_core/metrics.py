@@ -24,6 +24,12 @@ Plausibility (no ground truth): hand penetration (mm, mean and 95th percentile o
 hand vertex per frame and hand, over pairs near the object), support ratio, in-grasp sliding
 (mm/s), foot skating (cm/frame, as above), floor penetration (mm), body-object penetration
 (mm, non-hand vertices), jerk (m/s^3).
+Holding (``hold_metrics``, with the hands' part labels): the support ratio only asks that some
+hand vertex be near the object, which a fingertip on one side, a hook without the thumb or an
+object resting on the back of the wrist all pass. The hold measure asks what a viewer asks: do
+two palmar parts (palm, thumb, index, middle, ring, little, of one hand or of both) press from
+opposing sides, or does a palm carry it from below? Held ratio over the frames that need a
+hand, the longest unheld run, parts touching, and the same in two-hand and hand-over phases.
 """
 from __future__ import annotations
 
@@ -50,6 +56,7 @@ class MotionGeometry:
     obj_transl: np.ndarray  # (T, 3)
     fps: float = 15.0
     grid: object = None  # optional SDFGrid: exact distances are computed only where it reads < 3 cm
+    hand_parts: tuple | None = None  # (left, right) part labels of hand_ids' vertices (body.hand_parts)
 
     def sdf(self, local: np.ndarray) -> np.ndarray:
         """Signed distance of object-frame points (N, 3): exact (libigl) near the surface; where
@@ -179,7 +186,7 @@ def plausibility_metrics(m: MotionGeometry, body_ids_no_hands: np.ndarray | None
     if T >= 4:
         j3 = np.diff(m.joints, n=3, axis=0) * m.fps**3
         jerk = float(np.linalg.norm(j3, axis=-1).mean())
-    return {
+    out = {
         "hand_penetration_mean_mm": float(pen.mean()),
         "hand_penetration_p95_mm": float(np.percentile(pen, 95)),
         "support_ratio": support,
@@ -189,3 +196,144 @@ def plausibility_metrics(m: MotionGeometry, body_ids_no_hands: np.ndarray | None
         "body_object_penetration_mm": body_pen,
         "jerk": jerk,
     }
+    if m.hand_parts is not None:
+        out.update(hold_metrics(m))
+    return out
+
+
+# --- holding: opposing palmar contacts, or a palm under the object ---
+HOLD_CONTACT_M = 0.005  # a palmar vertex this near the surface (or inside) touches
+OPPOSE_COS = -0.5  # two parts oppose when their contact normals are more than 120 degrees apart
+# (a friction cone of ~30 degrees, friction coefficient ~0.58, at each: the antipodal condition)
+SUPPORT_COS = 0.6  # a palm supports from below when its contact normal is within ~53 degrees of straight down
+HELD_RATIO_OK = 0.9  # a candidate that holds in fewer of the frames that need a hand does not "hold"
+
+
+def need_hand_frames(obj_rot: np.ndarray, obj_transl: np.ndarray, lift_m: float = 0.01) -> np.ndarray:
+    """(T,) frames where a hand must hold the object: it moves (``moving_frames``), or it is
+    still but above its lowest height between two moving spans (held in the air; a still object
+    before the first or after the last movement rests on something, also on a higher shelf)."""
+    moving = moving_frames(obj_rot, obj_transl)
+    need = moving.copy()
+    if moving.any():
+        a, b = np.flatnonzero(moving)[[0, -1]]
+        lifted = obj_transl[:, 2] > obj_transl[:, 2].min() + lift_m
+        inner = np.zeros_like(moving)
+        inner[a:b + 1] = True
+        need |= lifted & inner
+    return need
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(T,) bool -> [(first, last)] inclusive runs of True."""
+    idx = np.flatnonzero(np.diff(np.r_[0, mask.astype(np.int8), 0]))
+    return [(int(a), int(b) - 1) for a, b in zip(idx[::2], idx[1::2])]
+
+
+def hold_frames(sds, locals_, parts, obj_rot: np.ndarray, normal_fn, contact_m: float = HOLD_CONTACT_M) -> dict:
+    """Per frame, whether the hands hold the object (see ``hold_metrics``).
+
+    sds [(T, n_h)] signed distances of each hand's vertices, locals_ [(T, n_h, 3)] the same
+    vertices in the object frame, parts [(n_h,)] their part labels (``body.hand_parts``; -1 holds
+    nothing), obj_rot (T, 3, 3); ``normal_fn`` object-frame points (N, 3) -> outward unit surface
+    normals (N, 3). Returns held (T,), touching (T, 2, 6) bool (hand, part), opposed (T,),
+    supported (T,)."""
+    T = obj_rot.shape[0]
+    touching = np.zeros((T, 2, 6), bool)
+    normals = np.zeros((T, 2, 6, 3))
+    for h in range(2):
+        lab = np.asarray(parts[h])
+        c = (np.asarray(sds[h]) < contact_m) & (lab >= 0)[None]
+        if not c.any():
+            continue
+        tt, vv = np.nonzero(c)
+        nrm = normal_fn(np.asarray(locals_[h])[tt, vv])  # (N, 3) object frame
+        nrm = np.einsum("nij,nj->ni", obj_rot[tt], nrm)  # world
+        p = lab[vv]
+        np.add.at(normals[:, h], (tt, p), nrm)
+        touching[tt, h, p] = True
+    ln = np.linalg.norm(normals, axis=-1, keepdims=True)
+    normals = np.where(ln > 1e-9, normals / np.maximum(ln, 1e-12), 0.0)
+    flat = normals.reshape(T, 12, 3)
+    tf = touching.reshape(T, 12)
+    dots = np.einsum("tic,tjc->tij", flat, flat)
+    pair = tf[:, :, None] & tf[:, None, :]
+    opposed = ((dots < OPPOSE_COS) & pair).any((1, 2))
+    supported = (touching[:, :, 0] & (normals[:, :, 0, 2] < -SUPPORT_COS)).any(1)
+    return {"held": opposed | supported, "touching": touching, "opposed": opposed, "supported": supported}
+
+
+def hold_summary(hf: dict, need: np.ndarray) -> dict[str, float]:
+    """The hold measure's numbers from ``hold_frames`` and the frames that need a hand (T,):
+    - hold_ratio: share of those frames held (1 when none needs a hand);
+    - hold_longest_unheld: the longest run of them not held (frames);
+    - hold_parts: mean number of parts (of 12: palm and five fingers per hand) touching in them;
+    - hold_two_hand_ratio: held share of those where both hands touch (palmar side);
+    - hold_handover_ratio / hold_handovers: held share of the hand-over frames (from the last
+      frame only one hand touches to the first only the other does) and their number."""
+    held, touching = hf["held"], hf["touching"]
+    out = {"hold_ratio": float(held[need].mean()) if need.any() else 1.0,
+           "hold_longest_unheld": float(max([b - a + 1 for a, b in _runs(need & ~held)], default=0)),
+           "hold_parts": float(touching[need].reshape(-1, 12).sum(1).mean()) if need.any() else 0.0}
+    hands = touching.any(2)  # (T, 2)
+    both = hands.all(1) & need
+    out["hold_two_hand_ratio"] = float(held[both].mean()) if both.any() else 1.0
+    only = np.where(hands[:, 0] & ~hands[:, 1], 0, np.where(hands[:, 1] & ~hands[:, 0], 1, -1))
+    hand_over = np.zeros_like(need)
+    last, count = None, 0
+    for t in np.flatnonzero(only >= 0):
+        if last is not None and only[t] != only[last]:
+            hand_over[last:t + 1] = True
+            count += 1
+        last = t
+    ho = hand_over & need
+    out["hold_handover_ratio"] = float(held[ho].mean()) if ho.any() else 1.0
+    out["hold_handovers"] = float(count)
+    return out
+
+
+def exact_normals(obj: ObjectGeometry):
+    """A ``normal_fn`` for ``hold_frames``: the outward normal of the nearest triangle (libigl)."""
+    v, f = obj.vertices, obj.faces
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-15)
+    vol = np.einsum("ij,ij->i", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])).sum()
+    fn *= 1.0 if vol >= 0 else -1.0  # meshes wound inward read the same
+
+    def normal_fn(pts: np.ndarray) -> np.ndarray:
+        import igl
+
+        P = np.ascontiguousarray(pts, dtype=np.float64).reshape(-1, 3)
+        if len(P) == 0:
+            return np.zeros((0, 3))
+        d, I, C, _ = igl.signed_distance(P, v, f, sign_type=igl.SIGNED_DISTANCE_TYPE_UNSIGNED)
+        return fn[np.asarray(I, np.int64)]
+
+    return normal_fn
+
+
+def grid_normals(grid):
+    """A ``normal_fn`` for ``hold_frames`` from an SDF grid's gradient (cheap, for ranking)."""
+    import torch
+
+    def normal_fn(pts: np.ndarray) -> np.ndarray:
+        with torch.enable_grad():
+            q = torch.as_tensor(np.asarray(pts, np.float32)).reshape(-1, 3).requires_grad_(True)
+            (g,) = torch.autograd.grad(grid.query(q).sum(), q)
+        g = g.numpy().astype(np.float64)
+        return g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
+
+    return normal_fn
+
+
+def hold_metrics(m: MotionGeometry) -> dict[str, float]:
+    """The hold measure of one motion (needs ``m.hand_parts``): per frame and hand, the palmar
+    contacts of the palm and each finger with the object's outward normal there; the object is
+    held when two touching parts (of one hand or of both) press from opposing sides (normals more
+    than 120 degrees apart) or a palm supports it from below; numbers as in ``hold_summary``,
+    over the frames that need a hand (``need_hand_frames``)."""
+    if m.hand_parts is None:
+        raise ValueError("hold_metrics needs the hands' part labels (MotionGeometry.hand_parts)")
+    locals_ = [m.to_object(m.vertices[:, ids]) for ids in m.hand_ids]
+    hf = hold_frames(m.hand_sdf(), locals_, m.hand_parts, m.obj_rot, exact_normals(m.obj))
+    return hold_summary(hf, need_hand_frames(m.obj_rot, m.obj_transl))

@@ -55,6 +55,7 @@ class SamplerConfig:
     lock_settle: float | None = 0.001  # a held hand hovering farther than this (m) is moved onto the surface (None: not)
     lock_support: int = 15  # frames (15 Hz) a hold may be extended where the object moves with no hand on it (0: not)
     lock_lean: bool = True  # where a held wrist is beyond the arm's reach, the torso leans towards it (grasp_lock.lean)
+    lock_close: bool = True  # each held hand is closed on the object with opposition first (finger_closure.py)
     guide: GuidanceConfig = GuidanceConfig()
 
     def replace(self, **kw) -> "SamplerConfig":
@@ -431,9 +432,24 @@ class BaselineSampler(Sampler):
 
 
 # --- ranking candidates ---
+def _hold_ratio(scene: Scene, sds: list, locals_: list) -> float:
+    """The hold measure's held ratio (metrics.hold_frames, the metric's exact normals) of one
+    candidate at 15 Hz: hand vertices' distances [(L, n_h)] and object-frame positions."""
+    from .body.hand_parts import hand_parts
+    from .metrics import exact_normals, hold_frames, need_hand_frames
+
+    R = scene.obj_rot.double().numpy()
+    need = need_hand_frames(R, scene.obj_transl.double().numpy())
+    if not need.any():
+        return 1.0
+    hf = hold_frames(sds, locals_, hand_parts(scene.body), R, exact_normals(scene.geom))
+    return float(hf["held"][need].mean())
+
+
 def quick_scores(scene: Scene, res: SampleResult) -> list[dict]:
     """Cheap plausibility per candidate at 15 Hz from the SDF grid (hand vertices, soles):
-    penetration p95 (mm), support ratio, in-grasp sliding (mm/s), floor depth (mm), the share of
+    penetration p95 (mm), support ratio, held ratio (the hold measure), in-grasp sliding (mm/s),
+    floor depth (mm), the share of
     the frames to hold in which each hand holds (held_left, held_right; None without such
     frames) and a score (lower is better) used to rank candidates."""
     body, C = scene.body, res.transl.shape[0]
@@ -472,8 +488,10 @@ def quick_scores(scene: Scene, res: SampleResult) -> list[dict]:
         sliding = float(torch.cat(slide).mean() * 1000 * FPS) if slide else 0.0
         floor = float((-v[:, nl + nr:, 2].min(1).values).clamp_min(0).mean() * 1000)
         p95 = float(torch.quantile(pen.float(), 0.95))
-        score = p95 + 50.0 * (1 - support) + 0.05 * sliding + floor
-        out.append({"penetration_p95_mm": p95, "support_ratio": support, "sliding_mm_s": sliding,
+        hold = _hold_ratio(scene, [hands[0].numpy(), hands[1].numpy()],
+                           [local[:, :nl].double().numpy(), local[:, nl:nl + nr].double().numpy()])
+        score = p95 + 50.0 * (1 - support) + 50.0 * (1 - hold) + 0.05 * sliding + floor
+        out.append({"penetration_p95_mm": p95, "support_ratio": support, "hold_ratio": hold, "sliding_mm_s": sliding,
                     "floor_mm": floor, "held_left": share[0], "held_right": share[1], "score": score})
     return out
 

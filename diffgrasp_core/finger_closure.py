@@ -1,0 +1,367 @@
+"""Fingers closed on the object at inference, with opposition.
+
+The network's fingers near an object are an average of the grasps it saw: often splayed on one
+side of it, or curled past it. For every interval a hand holds (the grasp lock's segments), this
+stage takes the network's wrist pose in the object's frame at the segment's anchor frame, opens
+the hand, backs it out of the object, and closes the fingers onto the object's SDF with the data
+generator's closure (``data.hand.close_fingers``). The result must *hold* by the hold measure
+(``metrics.hold_frames``: two palmar parts pressing from opposing sides, or a palm under the
+object; with the other hand when it holds too). Where the network's wrist admits no holding
+closure, nearby wrist poses are tried (rolled about the hand's long axis, tilted, the palm
+brought onto the surface along its normal) and the one nearest the network's that holds is kept;
+the lock then carries that wrist and those fingers (the arm follows by its IK).
+
+While the object rests on a surface (a table) in a segment, the surface is an obstacle: fingers
+stop on it instead of passing through, and wrist poses that put the hand through it are not
+chosen.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .body.hand_parts import hand_part_labels
+from .data.hand import FINGERS, HandGeometry, _to_obj, close_fingers, joint_axes, rest_frame
+from .grasp_lock import depenetrate
+from .metrics import exact_normals, hold_frames
+from .rotations import axis_angle_to_matrix
+
+PRE_SHAPE = np.array([0.15, 0.15, 0.1] * 4 + [-0.2, 0.1, 0.1])  # open, thumb out (the generator's)
+SURFACE_ALLOW = 0.003  # m: how far below a resting surface's plane a hand vertex may be
+
+
+@dataclass
+class Closure:
+    """A closed hand in the object frame: the wrist's rotation and position (wrist-local ->
+    object), the 15 finger rotations (15, 3, 3), whether it holds, and what was tried."""
+    rel_rot: np.ndarray
+    rel_pos: np.ndarray
+    fingers: np.ndarray
+    holds: bool
+    moved: bool  # the wrist was moved from the network's pose
+    tried: int
+
+
+class HandCloser:
+    """Closes one body's hands on one object (SDF grid in the object frame)."""
+
+    def __init__(self, body, betas, sdf, geom, side_names=("left", "right")):
+        self.sdf = sdf
+        self.vertices = np.asarray(geom.vertices, np.float64)  # the object's mesh, its frame
+        # area-uniform surface samples (the pinch search's contact candidates)
+        self.surface = np.asarray(geom.surface_points, np.float64)
+        b = np.asarray(torch.as_tensor(betas).reshape(-1).cpu().numpy(), np.float32)
+        self.hands = [HandGeometry(body, b, s) for s in side_names]
+        self.labels = [hand_part_labels(body, s) for s in side_names]
+        self.axes = [torch.as_tensor(joint_axes(s), dtype=torch.float32) for s in side_names]
+        self.normal_fn = exact_normals(geom)  # as the hold measure's (the grid's round off edges)
+
+    def finger_rotmats(self, h: int, theta: np.ndarray) -> np.ndarray:
+        """(15,) flexion angles -> (15, 3, 3) local finger rotations."""
+        aa = torch.as_tensor(theta, dtype=torch.float32)[:, None] * self.axes[h]
+        return axis_angle_to_matrix(aa.double()).numpy()
+
+    def _holds(self, h: int, pts: np.ndarray, other: np.ndarray | None) -> tuple[bool, int]:
+        """Does hand h (object-frame vertices (n, 3)) hold, alone or with the other hand's
+        vertices (or None)? Also the number of its parts touching."""
+        sds = [np.ones((1, len(self.labels[0]))), np.ones((1, len(self.labels[1])))]
+        locs = [np.zeros((1, len(self.labels[0]), 3)), np.zeros((1, len(self.labels[1]), 3))]
+        with torch.no_grad():
+            sds[h] = self.sdf.query(torch.as_tensor(pts, dtype=torch.float32)).numpy()[None]
+        locs[h] = pts[None]
+        if other is not None:
+            o = 1 - h
+            with torch.no_grad():
+                sds[o] = self.sdf.query(torch.as_tensor(other, dtype=torch.float32)).numpy()[None]
+            locs[o] = other[None]
+        hf = hold_frames(sds, locs, self.labels, np.eye(3)[None], self.normal_fn)
+        return bool(hf["held"][0]), int(hf["touching"][0, h].sum())
+
+    def _close_at(self, h: int, R: np.ndarray, t: np.ndarray, obstacle, other):
+        hand = self.hands[h]
+        theta = close_fingers(hand, self.sdf, R, t, active_fingers=FINGERS, start=PRE_SHAPE.copy(), obstacle=obstacle)
+        pts = _to_obj(hand.local(torch.as_tensor(theta, dtype=torch.float32)[None]), R, t)[0].numpy()
+        with torch.no_grad():
+            d = self.sdf.query(torch.as_tensor(pts, dtype=torch.float32)).numpy()
+        pen = float(max(0.0, -d.min()))
+        if obstacle is not None:
+            pen = max(pen, float(max(0.0, -(obstacle(pts) + SURFACE_ALLOW).min())))
+        held, parts = self._holds(h, pts, other)
+        return theta, held, parts, pen
+
+    def holds_as_is(self, h: int, rel_rot: np.ndarray, rel_pos: np.ndarray, fingers: np.ndarray, obstacle=None,
+                    other: np.ndarray | None = None) -> bool:
+        """Does hand h already hold with these fingers (15, 3, 3) at this wrist pose, sinking no
+        deeper than 3 mm into the object or the resting surface?"""
+        from .rotations import matrix_to_axis_angle
+
+        aa = matrix_to_axis_angle(torch.as_tensor(np.asarray(fingers), dtype=torch.float64)).float()
+        pts = _to_obj(self.hands[h].local_aa(aa[None]), np.asarray(rel_rot), np.asarray(rel_pos))[0].numpy()
+        with torch.no_grad():
+            d = self.sdf.query(torch.as_tensor(pts, dtype=torch.float32)).numpy()
+        if d.min() < -0.003 or (obstacle is not None and (obstacle(pts) + SURFACE_ALLOW).min() < 0):
+            return False
+        return self._holds(h, pts, other)[0]
+
+    def lift_clear(self, h: int, rel_rot, rel_pos, fingers, obstacle, max_lift: float = 0.05) -> np.ndarray | None:
+        """The object-frame shift (3,) that lifts the hand (these fingers) clear of the resting
+        surface ``obstacle`` (straight up from it, 2 mm of clearance), or None when it is clear or
+        would need more than ``max_lift``."""
+        pts = self._points(h, np.asarray(rel_rot), np.asarray(rel_pos), fingers)
+        low = float(obstacle(pts).min())
+        if low >= -SURFACE_ALLOW or -low > max_lift:
+            return None
+        return obstacle.up * (0.002 - low)
+
+    def close(self, h: int, rel_rot: np.ndarray, rel_pos: np.ndarray, obstacle=None, other: np.ndarray | None = None,
+              search: bool = True, max_tries: int = 9) -> Closure:
+        """Close hand h at the wrist pose (rel_rot (3, 3), rel_pos (3,), object frame); ``obstacle``
+        object-frame points (N, 3) -> clearance (N,) (a resting surface), ``other`` the other
+        hand's object-frame vertices where it holds too; at most ``max_tries`` wrist poses.
+        See the module doc."""
+        hand = self.hands[h]
+        R0 = np.asarray(rel_rot, np.float64)
+        pre = _to_obj(hand.local(torch.as_tensor(PRE_SHAPE, dtype=torch.float32)[None]), R0, rel_pos)[0]
+        t0 = np.asarray(rel_pos, np.float64) + depenetrate(pre, self.sdf, allow=0.001, max_shift=0.05)
+        best = None
+        tried = 0
+        theta, held, parts, pen = self._close_at(h, R0, t0, obstacle, other)
+        ok = held and pen <= 0.003
+        best = ((not ok, -parts, pen), R0, t0, self.finger_rotmats(h, theta), ok)
+        tried = 1
+        if not ok and search:  # pinches on opposing faces near the hand, then the generator's grasps
+            for R, t, fingers in self._pinch_grasps(h, R0, t0, obstacle, other):
+                tried += 1
+                cost = _rot_angle(R.T @ R0) + float(np.linalg.norm(t - t0)) / 0.05
+                best = ((False, cost, 0.0), R, t, fingers, True)
+                ok = True
+                break
+        if not ok and search:
+            for R, t, fingers in self._generator_grasps(h, R0, t0, obstacle):
+                tried += 1
+                pts = self._points(h, R, t, fingers)
+                held, parts = self._holds(h, pts, other)
+                if not held:
+                    continue
+                cost = _rot_angle(R.T @ R0) + float(np.linalg.norm(t - t0)) / 0.05
+                key = (False, cost, 0.0)
+                if key < best[0]:
+                    best = (key, R, t, fingers, True)
+        key, R, t, fingers, ok = best
+        moved = not (np.allclose(R, R0) and np.allclose(t, t0))
+        return Closure(R, t, fingers, ok, moved, tried)
+
+    def _points(self, h: int, R: np.ndarray, t: np.ndarray, fingers: np.ndarray) -> np.ndarray:
+        from .rotations import matrix_to_axis_angle
+
+        aa = matrix_to_axis_angle(torch.as_tensor(np.asarray(fingers), dtype=torch.float64)).float()
+        return _to_obj(self.hands[h].local_aa(aa[None]), R, t)[0].numpy()
+
+    def _pinch_grasps(self, h: int, R0: np.ndarray, t0: np.ndarray, obstacle, other, radius: float = 0.09,
+                      max_close: int = 6):
+        """Holding (R, t, fingers) pinches near the network's hand: pairs of surface points with
+        opposing normals (thumb on one, index and middle on the other) within reach of its palm,
+        the hand rotated onto each pair's axis (rolled so its palm faces the way the network's
+        does), those that sink into the object or the resting surface dropped, the nearest to the
+        network's wrist closed first; yields those that hold."""
+        hand = self.hands[h]
+        lab = self.labels[h]
+        palm = R0 @ hand.palm_centre + t0
+        S = self.surface[np.linalg.norm(self.surface - palm, axis=1) < radius]
+        if len(S) < 8:
+            return
+        rng = np.random.default_rng(0)
+        N = self.normal_fn(S)
+        P1 = rng.choice(len(S), min(len(S), 160), replace=False)
+        v = S[None] - S[P1, None]  # (p, s, 3)
+        d = np.linalg.norm(v, axis=-1)
+        along = np.einsum("psc,pc->ps", v, -N[P1]) / np.maximum(d, 1e-9)  # p2 straight across, inward
+        opp = np.einsum("sc,pc->ps", N, N[P1])
+        score = np.where((along > 0.9) & (opp < -0.8) & (d > 0.004) & (d < 0.075), d, np.inf)
+        j = score.argmin(1)
+        keep = np.isfinite(score[np.arange(len(P1)), j])
+        pairs = [(S[a], S[b], float(d[i, b])) for i, (a, b) in enumerate(zip(P1, j)) if keep[i]]
+        if not pairs:
+            return
+        cands = []
+        n0 = R0 @ rest_frame(hand.side)[:, 1]  # the network's palm normal
+        for shape in PINCH_SHAPES:
+            th = torch.as_tensor(shape, dtype=torch.float32)
+            loc = hand.local(th[None])[0].numpy()
+            tp = loc[(hand.segment == 15) & (lab == 1)].mean(0)
+            ip = loc[(hand.segment == 3) & (lab == 2)].mean(0)
+            ap = float(np.linalg.norm(ip - tp))
+            ul = (ip - tp) / ap
+            for p1, p2, dist in pairs:
+                if not dist + 0.01 < ap < dist + 0.045:
+                    continue
+                for thumb, index in ((p1, p2), (p2, p1)):
+                    u = (index - thumb) / dist
+                    Ra = _align(ul, u)
+                    for roll in np.linspace(-np.pi, np.pi, 12, endpoint=False):
+                        R = _about(u, roll) @ Ra
+                        if (R @ rest_frame(hand.side)[:, 1]) @ n0 < 0.0:  # the palm turned away from the network's
+                            continue
+                        t = (thumb + index) / 2 - R @ ((tp + ip) / 2)
+                        cost = _rot_angle(R.T @ R0) + float(np.linalg.norm(t - t0)) / 0.05
+                        cands.append((cost, R, t, shape, loc))
+        if not cands:
+            return
+        cands.sort(key=lambda c: c[0])
+        cands = cands[:1500]
+        # the open pinch must not sink into the object or the surface (batched, every 3rd vertex)
+        dd = []
+        for s0 in range(0, len(cands), 250):
+            chunk = cands[s0:s0 + 250]
+            pts = np.stack([c[4][::3] @ c[1].T + c[2] for c in chunk])  # (C, n/3, 3)
+            with torch.no_grad():
+                dd.append(self.sdf.query(torch.as_tensor(pts, dtype=torch.float32)).numpy().min(1))
+        dd = np.concatenate(dd)
+        closed = 0
+        for c, dmin in zip(cands, dd):
+            if dmin < -0.003:
+                continue
+            if obstacle is not None and (obstacle(c[4] @ c[1].T + c[2]) + SURFACE_ALLOW).min() < 0:
+                continue
+            cost, R, t, shape, _ = c
+            theta = close_fingers(hand, self.sdf, R, t, active_fingers=("thumb", "index", "middle"), start=shape.copy(),
+                                  obstacle=obstacle)
+            fingers = self.finger_rotmats(h, theta)
+            p = self._points(h, R, t, fingers)
+            closed += 1
+            with torch.no_grad():
+                pen = float(-self.sdf.query(torch.as_tensor(p, dtype=torch.float32)).min())
+            if pen <= 0.003 and self._holds(h, p, other)[0]:
+                yield R, t, fingers
+                return
+            if closed >= max_close:
+                return
+
+    def _generator_grasps(self, h: int, R0: np.ndarray, t0: np.ndarray, obstacle, tries: int = 3):
+        """(R, t, fingers (15, 3, 3)) grasps of the data generator's kinds for this object's size
+        (``data.hand.synthesize_grasp``: power, top, pinch, or palms pressing on a large one),
+        approached from where the network's wrist is, in the object's frame."""
+        from .data.hand import synthesize_grasp
+        from .data.teacher import LARGE
+        from .geometry import SDFGrid
+
+        lo, hi = self.vertices.min(0), self.vertices.max(0)
+        extent = hi - lo
+        o = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])  # its frame: centred in x, y, base at 0
+        o_t = torch.as_tensor(o, dtype=self.sdf.lo.dtype)
+        gsdf = SDFGrid(self.sdf.values, self.sdf.lo - o_t, self.sdf.hi - o_t)
+        a = -(t0 - o)
+        a[2] = 0.0
+        if np.linalg.norm(a) < 1e-6:
+            a = np.array([1.0, 0.0, 0.0])
+        a /= np.linalg.norm(a)
+        if extent[:2].max() >= LARGE:
+            kinds = ("press",)
+        elif extent[2] < 0.045:
+            kinds = ("top", "pinch")
+        else:
+            kinds = ("power", "top", "pinch")
+        obst = None if obstacle is None else (lambda p: obstacle(np.asarray(p) + o))
+        rng = np.random.default_rng(0)
+        for kind in kinds:
+            g = synthesize_grasp(self.hands[h], gsdf, extent, kind, a, rng, tries=tries, obstacle=obst)
+            if g is not None:
+                yield g.R_ow, g.t_ow + o, axis_angle_to_matrix(torch.as_tensor(g.fingers)).numpy()
+
+
+# pinch pre-shapes: index and middle flexed (apertures ~8, ~6.5 and ~5.5 cm to the thumb), ring and
+# little relaxed, the thumb straight out
+PINCH_SHAPES = [np.array([f, 0.8 * f, 0.5 * f] * 2 + [0.84, 1.08, 0.6] * 2 + [0.0, 0.0, 0.0]) for f in (0.3, 0.6, 0.9)]
+
+
+def _align(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit vector a onto unit vector b."""
+    v = np.cross(a, b)
+    c = float(a @ b)
+    if np.linalg.norm(v) < 1e-9:
+        if c > 0:
+            return np.eye(3)
+        perp = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
+        return _about(perp / np.linalg.norm(perp), np.pi)
+    return _about(v / np.linalg.norm(v), float(np.arctan2(np.linalg.norm(v), c)))
+
+
+def _about(axis: np.ndarray, angle: float) -> np.ndarray:
+    from .rotations import rotation_about
+
+    return rotation_about(axis, angle)
+
+
+def _rot_angle(R: np.ndarray) -> float:
+    return float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+
+
+def surface_obstacle(obj_rot: np.ndarray, obj_transl: np.ndarray, geom_vertices: np.ndarray, frames: np.ndarray,
+                     moving: np.ndarray):
+    """The resting surface under the object in the given frames, as an obstacle for the
+    closure: object-frame points (N, 3) -> height above the plane (N,), or None when the object
+    does not rest in any of those frames. The plane is horizontal at the object's lowest vertex
+    while it rests (before it is lifted or after it is put down); a hand may pass below it only
+    beyond 10 cm of the object's footprint (a table's edge is not known: the footprint is
+    the one place sure to be table)."""
+    still = [int(f) for f in frames if not moving[int(f)]]
+    if not still:
+        return None
+    f = still[0]
+    R, t = obj_rot[f], obj_transl[f]
+    world = geom_vertices @ R.T + t
+    z0 = float(world[:, 2].min())
+    if z0 < 0.005:  # on the floor: the feet term and the floor already keep the body above it
+        return None
+    lo, hi = world[:, :2].min(0) - 0.10, world[:, :2].max(0) + 0.10
+
+    def clearance(pts: np.ndarray) -> np.ndarray:
+        w = np.asarray(pts, np.float64) @ R.T + t
+        inside = np.all((w[:, :2] >= lo) & (w[:, :2] <= hi), axis=1)
+        return np.where(inside, w[:, 2] - z0, 1.0)
+
+    clearance.up = R.T @ np.array([0.0, 0.0, 1.0])  # world up in the object's frame, while it rests
+    return clearance
+
+
+def plan_closer(scene, search: bool = True):
+    """The ``close`` callback of ``grasp_lock.plan`` for a sampling scene (15 Hz object poses,
+    SDF, body, betas): each segment's anchor hand closed with opposition, the resting surface
+    of the segment's still frames an obstacle."""
+    from .metrics import moving_frames
+
+    closer = HandCloser(scene.body, scene.betas, scene.sdf, scene.geom)
+    R = scene.obj_rot.double().numpy()
+    t = scene.obj_transl.double().numpy()
+    moving = moving_frames(R, t)
+    verts = np.asarray(scene.geom.vertices, np.float64)
+    stats = {"segments": 0, "held": 0, "moved": 0, "tried": 0}
+
+    def close(h, a, z, k, rel_rot, rel_pos, fingers, other):
+        obstacle = surface_obstacle(R, t, verts, np.arange(a, z + 1), moving)
+        stats["segments"] += 1
+        if closer.holds_as_is(h, rel_rot, rel_pos, fingers, obstacle, other):
+            stats["held"] += 1
+            return None  # the network's hand already holds: kept as it is
+        if obstacle is not None:  # through the resting surface: the same hand lifted clear of it, if that holds
+            lift = closer.lift_clear(h, rel_rot, rel_pos, fingers, obstacle)
+            if lift is not None:
+                rel_pos = rel_pos + lift
+                if closer.holds_as_is(h, rel_rot, rel_pos, fingers, obstacle, other):
+                    stats["held"] += 1
+                    stats["moved"] += 1
+                    return rel_rot, rel_pos, fingers
+        c = closer.close(h, rel_rot, rel_pos, obstacle=obstacle, other=other, search=search)
+        if not c.holds:  # nothing found that holds: the network's hand is kept
+            stats["tried"] += c.tried
+            return None
+        stats["held"] += int(c.holds)
+        stats["moved"] += int(c.moved)
+        stats["tried"] += c.tried
+        return c.rel_rot, c.rel_pos, c.fingers
+
+    close.stats = stats
+    close.normal_fn = closer.normal_fn
+    return close

@@ -1,0 +1,209 @@
+"""The hold measure (metrics.hold_*) and the inference-time finger closure (finger_closure)."""
+import numpy as np
+import pytest
+import torch
+
+from diffgrasp_core.body.hand_parts import PART_NAMES, hand_parts
+from diffgrasp_core.metrics import exact_normals, grid_normals, hold_frames, hold_summary, need_hand_frames
+
+
+@pytest.fixture(scope="module")
+def body():
+    from diffgrasp_core.body.model import load_body_model
+
+    return load_body_model()
+
+
+def _obj(mesh, name):
+    from diffgrasp_core.geometry import object_from_arrays
+
+    return object_from_arrays(mesh.vertices, mesh.faces, name)
+
+
+def _hand_points(hand, theta, R, t):
+    from diffgrasp_core.data.hand import _to_obj
+
+    return _to_obj(hand.local(torch.as_tensor(theta, dtype=torch.float32)[None]), R, t)[0].numpy()
+
+
+def _held(body, g, side, pts, other=None):
+    """hold_frames for one frame: hand `side` at object-frame points, the other hand far away
+    (or at `other`)."""
+    parts = hand_parts(body)
+    h = 0 if side == "left" else 1
+    sds = [np.ones((1, len(parts[0]))), np.ones((1, len(parts[1])))]
+    locs = [np.zeros((1, len(parts[0]), 3)), np.zeros((1, len(parts[1]), 3))]
+    sds[h], locs[h] = g.exact_sdf(pts)[None], pts[None]
+    if other is not None:
+        sds[1 - h], locs[1 - h] = g.exact_sdf(other)[None], other[None]
+    return hold_frames(sds, locs, parts, np.eye(3)[None], exact_normals(g))
+
+
+def test_part_labels_cover_palmar_side_only(body):
+    for labels in hand_parts(body):
+        counts = {PART_NAMES[k]: int((labels == k).sum()) for k in range(6)}
+        assert all(c > 30 for c in counts.values()), counts
+        assert (labels < 0).sum() > 0.4 * len(labels)  # the back of the hand, the wrist: hold nothing
+
+
+def test_flat_hand_on_top_of_a_box_is_not_held_under_it_is(body):
+    """A flat palm resting on a box's top face touches with palm and fingers but presses from one
+    side only (not held); the same hand flat under the box carries it (support from below); the
+    back of the hand under it holds nothing."""
+    import trimesh
+
+    from diffgrasp_core.data.hand import HandGeometry
+
+    g = _obj(trimesh.creation.box((0.3, 0.3, 0.1)), "box")
+    hand = HandGeometry(body, np.zeros(10), "right")
+    rest = hand.local(torch.zeros(1, 15))[0].numpy()
+    palm_y = rest[hand.segment == 0][:, 1].min()  # the palm's lowest point (palm normal is -y)
+    # canonical -> object: palm facing down (-y -> -z): rotate +90 degrees about x
+    down = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0.0]])
+    on_top = _hand_points(hand, np.zeros(15), down, np.zeros(3))
+    on_top[:, 2] += 0.05 - on_top[:, 2].min() + 0.001  # the hand's lowest vertex 1 mm above the top face
+    on_top[:, 0] += 0.1 - on_top[:, 0].min() - 0.2  # over the box
+    hf = _held(body, g, "right", on_top)
+    assert hf["touching"][0, 1].sum() >= 2  # palm and fingers touch
+    assert not hf["held"][0]
+    up = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0.0]])  # palm facing up, under the box
+    under = _hand_points(hand, np.zeros(15), up, np.zeros(3))
+    under[:, 2] += -0.05 - under[:, 2].max() - 0.001
+    under[:, 0] += 0.1 - under[:, 0].min() - 0.2
+    hf = _held(body, g, "right", under)
+    assert hf["supported"][0] and hf["held"][0]
+    back = _hand_points(hand, np.zeros(15), down, np.zeros(3))  # palm down, under the box: its back touches
+    back[:, 2] += -0.05 - back[:, 2].max() - 0.001
+    back[:, 0] += 0.1 - back[:, 0].min() - 0.2
+    hf = _held(body, g, "right", back)
+    assert not hf["touching"][0, 1].any() and not hf["held"][0]
+
+
+def test_open_fingers_on_one_side_of_a_cylinder_do_not_hold(body):
+    import trimesh
+
+    from diffgrasp_core.data.hand import HandGeometry, synthesize_grasp
+
+    cyl = trimesh.creation.cylinder(radius=0.035, height=0.2, sections=48)
+    cyl.apply_translation([0, 0, 0.1])
+    g = _obj(cyl, "cyl")
+    hand = HandGeometry(body, np.zeros(10), "right")
+    gr = synthesize_grasp(hand, g.sdf_grid(64), np.ptp(g.vertices, 0), "power", np.array([1.0, 0, 0]),
+                          np.random.default_rng(0))
+    # the generator's power-grasp wrist with the fingers open: palm and thumb base touch one side only
+    hf = _held(body, g, "right", _hand_points(hand, np.zeros(15), gr.R_ow, gr.t_ow))
+    assert hf["touching"][0, 1].any() and not hf["held"][0]
+
+
+def test_two_palms_on_opposite_faces_hold_one_does_not(body):
+    import trimesh
+
+    from diffgrasp_core.data.hand import HandGeometry
+
+    g = _obj(trimesh.creation.box((0.3, 0.3, 0.3)), "box")
+    hands = {s: HandGeometry(body, np.zeros(10), s) for s in ("left", "right")}
+    pts = {}
+    for side, sgn in (("left", -1.0), ("right", 1.0)):
+        c, si = 0.0, -sgn  # palm normal (canonical -y) -> facing the box: +x for the left hand at -x
+        R = np.array([[0, -si, 0], [si, 0, 0], [0, 0, 1.0]])  # about z by +-90 degrees
+        p = _hand_points(hands[side], np.zeros(15), R, np.zeros(3))
+        palm = p[hand_parts(body)[0 if side == "left" else 1] == 0]
+        face = 0.15 * sgn
+        p[:, 0] += (face - palm[:, 0].max() - 0.001) if side == "left" else (face - palm[:, 0].min() + 0.001)
+        p[:, 1:] -= palm[:, 1:].mean(0)  # the palm over the face's centre
+        pts[side] = p
+    alone = _held(body, g, "left", pts["left"])
+    assert alone["touching"][0, 0, 0] and not alone["held"][0]
+    both = _held(body, g, "left", pts["left"], other=pts["right"])
+    assert both["touching"][0, 1, 0] and both["held"][0]
+
+
+def test_hold_summary_runs_and_hand_overs():
+    T = 20
+    held = np.ones(T, bool)
+    held[8:12] = False
+    touching = np.zeros((T, 2, 6), bool)
+    touching[:10, 0, :2] = True
+    touching[9:, 1, :2] = True  # left until 9, both at 9, right from 10: one hand-over
+    need = np.ones(T, bool)
+    need[:2] = False
+    s = hold_summary({"held": held, "touching": touching}, need)
+    assert s["hold_ratio"] == pytest.approx(14 / 18)
+    assert s["hold_longest_unheld"] == 4
+    assert s["hold_handovers"] == 1
+    assert s["hold_handover_ratio"] == 0.0  # frames 8..10 are the hand-over, none held
+    assert s["hold_two_hand_ratio"] == 0.0  # frame 9
+
+
+def test_need_hand_frames_ignores_rest_on_a_shelf():
+    T = 30
+    R = np.tile(np.eye(3), (T, 1, 1))
+    t = np.zeros((T, 3))
+    t[5:10, 2] = np.linspace(0, 0.5, 5)  # lifted to a shelf at 0.5 m, then it rests there
+    t[10:, 2] = 0.5
+    need = need_hand_frames(R, t)
+    assert need[5:10].all() and not need[:4].any() and not need[12:].any()
+    t[20:25, 2] = np.linspace(0.5, 0.8, 5)  # taken again later: the pause in the air needs a hand
+    t[25:, 2] = 0.8
+    need = need_hand_frames(R, t)
+    assert need[12:19].all()
+
+
+def test_grid_normals_agree_with_exact():
+    import trimesh
+
+    g = _obj(trimesh.creation.icosphere(subdivisions=3, radius=0.05), "ball")
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(50, 3))
+    p = p / np.linalg.norm(p, axis=1, keepdims=True) * 0.052
+    n_exact = exact_normals(g)(p)
+    n_grid = grid_normals(g.sdf_grid(64))(p)
+    radial = p / np.linalg.norm(p, axis=1, keepdims=True)
+    assert (np.einsum("ij,ij->i", n_exact, radial) > 0.95).all()
+    assert (np.einsum("ij,ij->i", n_grid, radial) > 0.95).all()
+
+
+@pytest.mark.parametrize("shape", ["cylinder", "box", "slab", "ring"])
+def test_closure_holds_from_a_wrist_near_the_object(body, shape):
+    """From a wrist pose beside the object with the fingers splayed (not holding), the closure
+    (with the generator's grasps as its search) ends in a hand that holds by the hold measure,
+    sinking at most 3 mm."""
+    import trimesh
+
+    from diffgrasp_core.data.hand import _to_obj, rest_frame
+    from diffgrasp_core.finger_closure import HandCloser
+    from diffgrasp_core.rotations import matrix_to_axis_angle
+
+    if shape == "cylinder":
+        m = trimesh.creation.cylinder(radius=0.03, height=0.18, sections=40)
+    elif shape == "box":
+        m = trimesh.creation.box((0.06, 0.08, 0.16))
+    elif shape == "slab":
+        m = trimesh.creation.box((0.07, 0.14, 0.012))
+    else:
+        m = trimesh.creation.annulus(r_min=0.035, r_max=0.05, height=0.02)
+    m.apply_translation([0, 0, -m.bounds[0][2]])  # base at z = 0, centred in x, y
+    g = _obj(m, shape)
+    sdf = g.sdf_grid(64)
+    closer = HandCloser(body, np.zeros(10), sdf, g)
+    # the right hand approaching along +x, fingers forward, palm facing +y, 12 cm before the centre
+    f, n = np.array([1.0, 0, 0]), np.array([0, 1.0, 0])
+    tdir = np.cross(f, n)
+    R0 = np.stack([f, n, tdir], 1) @ rest_frame("right").T
+    t0 = np.array([-0.12, -0.03, 0.5 * m.bounds[1][2]])
+    c = closer.close(1, R0, t0)
+    assert c.holds, shape
+    aa = matrix_to_axis_angle(torch.as_tensor(c.fingers)).float()
+    pts = _to_obj(closer.hands[1].local_aa(aa[None]), c.rel_rot, c.rel_pos)[0].numpy()
+    assert g.exact_sdf(pts).min() > -0.003
+    assert _held(body, g, "right", pts)["held"][0]  # also with exact normals
+
+
+def test_a_candidate_that_does_not_hold_never_ranks_first():
+    from diffgrasp_core.api import rank_candidates
+
+    sc = [{"score": 1.0, "hold_ratio": 0.3, "held_left": 0.9, "held_right": 0.0},
+          {"score": 5.0, "hold_ratio": 0.97, "held_left": 0.9, "held_right": 0.0},
+          {"score": 2.0, "hold_ratio": 0.95, "held_left": 0.0, "held_right": 0.9}]
+    assert rank_candidates(sc)[0] == [2, 1, 0]
+    assert rank_candidates(sc, "left")[0] == [1, 0, 2]  # the chosen hand first, then holding
