@@ -24,9 +24,24 @@ def main(argv=None) -> int:
     ap.add_argument("--clip-seed", type=int, default=0)
     ap.add_argument("--out", required=True)
     ap.add_argument("--summary", action="store_true", help="print the means of --out and exit")
+    ap.add_argument("--markdown", action="store_true", help="print the means of --out as a Markdown table and exit")
     args = ap.parse_args(argv)
     out = Path(args.out)
     done = [json.loads(l) for l in out.read_text().splitlines()] if out.exists() else []
+    if args.markdown:
+        cols = [("hold_ratio", "{:.3f}"), ("hold_longest_unheld", "{:.1f}"), ("hold_parts", "{:.2f}"),
+                ("hold_two_hand_ratio", "{:.3f}"), ("hold_handover_ratio", "{:.3f}"), ("hands_through_surface_mm", "{:.1f}"),
+                ("contact_f1", "{:.3f}"), ("hands_jpe", "{:.2f}"), ("hand_penetration_p95_mm", "{:.2f}"),
+                ("collision_pct", "{:.4f}"), ("in_grasp_sliding_mm_s", "{:.1f}"), ("seconds", "{:.1f}")]
+        names = {"truth": "ground truth (generator)", "close_off": "closure off", "close_on": "closure on (default)"}
+        for split in sorted({r["split"] for r in done}):
+            for setting in ("truth", "close_off", "close_on"):
+                rows = [r for r in done if r["split"] == split and r["setting"] == setting]
+                if not rows:
+                    continue
+                cells = [fmt.format(float(np.mean([r[k] for r in rows]))) if k in rows[0] else "" for k, fmt in cols]
+                print(f"| {split} | {names[setting]} | {len(rows)} | " + " | ".join(cells) + " |")
+        return 0
     if args.summary:
         for split in sorted({r["split"] for r in done}):
             for setting in ("truth", "close_off", "close_on"):

@@ -610,7 +610,8 @@ def _to_request_frames(res, i, scene, t15, times, frames, fps, R, t, betas, gend
     if plan is not None:
         lp_req = plan.at(t15, times)
         Rm_t, rep = grasp_lock.lock(body, torch.as_tensor(betas), torch.as_tensor(Rm), torch.as_tensor(trm),
-                                    torch.as_tensor(R), torch.as_tensor(t), scene.sdf, lp_req, lean=lean)
+                                    torch.as_tensor(R), torch.as_tensor(t), scene.sdf, lp_req, lean=lean,
+                                    surface_points=scene.geom.surface_points)
         Rm = Rm_t.numpy()
         # only where the object moves does a loose hand show (the approach to a resting object may
         # be let go of without harm)
@@ -659,7 +660,7 @@ def motion_geometry(body: BodyModel, poses: np.ndarray, trans: np.ndarray, betas
     from .body.hand_parts import hand_parts
 
     m = MotionGeometry(np.concatenate(J), np.concatenate(V), hands, geom, np.asarray(obj_rot), np.asarray(obj_transl),
-                       fps=fps, hand_parts=hand_parts(body))
+                       fps=fps, hand_parts=hand_parts(body), poses=np.asarray(poses).reshape(len(poses), -1, 3))
     m.grid = grid
     return m
 

@@ -23,12 +23,11 @@ import numpy as np
 import torch
 
 from .body.hand_parts import hand_part_labels
-from .data.hand import FINGERS, HandGeometry, _to_obj, close_fingers, joint_axes, rest_frame
+from .data.hand import FINGERS, PRE_SHAPE, HandGeometry, _to_obj, close_fingers, joint_axes, rest_frame
 from .grasp_lock import depenetrate
 from .metrics import exact_normals, hold_frames
 from .rotations import axis_angle_to_matrix
 
-PRE_SHAPE = np.array([0.15, 0.15, 0.1] * 4 + [-0.2, 0.1, 0.1])  # open, thumb out (the generator's)
 SURFACE_ALLOW = 0.003  # m: how far below a resting surface's plane a hand vertex may be
 
 

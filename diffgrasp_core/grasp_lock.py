@@ -77,7 +77,8 @@ def extend_to_support(near: np.ndarray, need: np.ndarray, max_frames: int = 15) 
     needs support and no hand is on it given to the hand(s) holding it just before or just after
     the run (the model let go too early or took it too late; an object does not move by
     itself): a run between two holds of one hand joins them; between a hold of each hand
-    (a hand-over), each takes its half; at most ``max_frames`` from each end."""
+    (a hand-over), the receiving hand takes its second half and the releasing hand holds on over
+    all of it (it lets go only once the other hand holds); at most ``max_frames`` from each end."""
     out = near.copy()
     free = need & ~near.any(1)
     T = len(free)
@@ -94,8 +95,8 @@ def extend_to_support(near: np.ndarray, need: np.ndarray, max_frames: int = 15) 
         after = [h for h in (0, 1) if b + 1 < T and near[b + 1, h]]
         for h in set(before) | set(after):
             lo, hi = a, b
-            if h in before and h not in after:
-                hi = min(b, a + max_frames - 1) if not after else min(b, (a + b) // 2, a + max_frames - 1)
+            if h in before and h not in after:  # the releasing hand holds on until the receiving one has it
+                hi = min(b, a + max_frames - 1)
             elif h in after and h not in before:
                 lo = max(a, b - max_frames + 1) if not before else max(a, (a + b) // 2 + 1, b - max_frames + 1)
             elif b - a + 1 > 2 * max_frames:  # both ends held by h but a long run: from each end
@@ -115,20 +116,65 @@ class LockPlan:
     rel_pos: np.ndarray  # (T, 2, 3)
     fingers: np.ndarray  # (T, 2, 15, 3, 3)
     segments: dict  # {hand: [(first, last, anchor frame)]}
+    opening: np.ndarray | None = None  # (T, 2) weight of the open hand (pre-shape) in the motion's own fingers
 
     def at(self, src_t: np.ndarray, dst_t: np.ndarray) -> "LockPlan":
         """The plan at other times (seconds): weights linearly, anchors from the nearest frame."""
         w = np.stack([np.interp(dst_t, src_t, self.weight[:, h]) for h in (0, 1)], 1)
+        op = None if self.opening is None else np.stack([np.interp(dst_t, src_t, self.opening[:, h]) for h in (0, 1)], 1)
         near = np.clip(np.searchsorted(src_t, dst_t), 0, len(src_t) - 1)
         prev = np.clip(near - 1, 0, len(src_t) - 1)
         near = np.where(np.abs(src_t[prev] - dst_t) < np.abs(src_t[near] - dst_t), prev, near)
-        return LockPlan(w, self.rel_rot[near], self.rel_pos[near], self.fingers[near], {})
+        return LockPlan(w, self.rel_rot[near], self.rel_pos[near], self.fingers[near], {}, op)
+
+
+def opening_weights(T: int, segs: dict, ramp: int, shape_frames: int) -> np.ndarray:
+    """(T, 2) weight of the open hand around each hold: it rises over ``shape_frames`` before
+    the lock's ramp-in (the hand opens as it approaches), stays 1 under the ramps (the fingers
+    close from open onto the grasp, and open from it at release) and falls over ``shape_frames``
+    after the ramp-out (the hand relaxes as it retreats). Smoothstep in and out."""
+    out = np.zeros((T, 2))
+    if shape_frames <= 0:
+        return out
+    f = np.arange(T, dtype=np.float64)
+    for h, ss in segs.items():
+        for a, z, _ in ss:
+            up = np.clip((f - (a - ramp - shape_frames - 1)) / (shape_frames + 1), 0, 1)
+            down = np.clip(((z + ramp + shape_frames + 1) - f) / (shape_frames + 1), 0, 1)
+            w = np.minimum(up, down)
+            out[:, h] = np.maximum(out[:, h], w * w * (3 - 2 * w))
+    return out
+
+
+def open_hand_rotmats(side: str) -> np.ndarray:
+    """(15, 3, 3) finger rotations of the open pre-shape (the data generator's) of one hand."""
+    from .data.hand import PRE_SHAPE, joint_axes
+
+    return axis_angle_to_matrix(torch.as_tensor(PRE_SHAPE[:, None] * joint_axes(side))).numpy()
+
+
+def _open_fingers(rotmats: torch.Tensor, opening: np.ndarray | None) -> torch.Tensor:
+    """rotmats with each hand's fingers slerped toward the open pre-shape by ``opening`` (T, 2)."""
+    if opening is None or not (opening > 0).any():
+        return rotmats
+    rm = rotmats.clone()
+    for h, side in ((0, "left"), (1, "right")):
+        f = np.flatnonzero(opening[:, h] > 0)
+        if len(f) == 0:
+            continue
+        ft = torch.as_tensor(f)
+        idx = torch.as_tensor(FINGERS[h])
+        F0 = matrix_to_quaternion(rm[ft][:, idx])
+        F1 = matrix_to_quaternion(torch.as_tensor(open_hand_rotmats(side), dtype=rm.dtype)).expand_as(F0)
+        w = torch.as_tensor(opening[f, h], dtype=rm.dtype)[:, None, None]
+        rm[ft[:, None], idx[None]] = quaternion_to_matrix(_slerp(F0, F1, w))
+    return rm
 
 
 def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
          obj_transl: torch.Tensor, sdf, contact_ids: dict, on_m: float = 0.01, gap: int = 2, min_len: int = 3,
          ramp: int = 4, depen: bool = True, settle_gap: float | None = 0.001, support: int = 15,
-         close=None) -> LockPlan:
+         close=None, shape_frames: int = 5) -> LockPlan:
     """The lock plan of one motion: rotmats (T, 55, 3, 3), transl (T, 3), the object's poses
     (T, 3, 3), (T, 3) and SDF grid (object frame); ``contact_ids`` {hand: vertex ids v_s}.
     ``depen``: an anchor hand that still sinks into the object is moved out (``depenetrate``);
@@ -232,7 +278,7 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
             rel_rot[:, h] = a_rot[nearest]
             rel_pos[:, h] = a_pos[nearest]
             fingers[:, h] = a_fing[nearest]
-    return LockPlan(weight, rel_rot, rel_pos, fingers, segs)
+    return LockPlan(weight, rel_rot, rel_pos, fingers, segs, opening_weights(T, segs, ramp, shape_frames))
 
 
 def _holding(body, nf, locals_, ds, hand_sets, Rt) -> dict:
@@ -525,7 +571,7 @@ def apply(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: t
     smoothed over +-2 frames) and the hand keeps the model's own pose there, rather than being
     left short of the object with its grasp rotation (which pushes the fingers into it)."""
     w = np.asarray(lp.weight, dtype=np.float64)
-    rotmats_in = rotmats
+    rotmats = rotmats_in = _open_fingers(rotmats, lp.opening)  # the hand opens before it closes on the object
     if lean_torso:
         rotmats, leaned = lean(body, betas, rotmats_in, transl, obj_rot, obj_transl, w, lp)
     else:
@@ -595,11 +641,12 @@ def unsink(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: 
 
 
 def lock(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
-         obj_transl: torch.Tensor, sdf, lp: LockPlan, lean: bool = True, unsink_passes: int = 3
-         ) -> tuple[torch.Tensor, dict]:
+         obj_transl: torch.Tensor, sdf, lp: LockPlan, lean: bool = True, unsink_passes: int = 3,
+         surface_points: np.ndarray | None = None) -> tuple[torch.Tensor, dict]:
     """``apply`` the plan (``lean``: the torso may lean to reach), then ``unsink`` the frames it does
     not hold - again while a hand still sinks deeper than its tolerance (each pass is one
-    first-order step out along the SDF's normal; at most ``unsink_passes``)."""
+    first-order step out along the SDF's normal; at most ``unsink_passes``); with the object's
+    ``surface_points``, last lift hands out of the surface it rests on (``resting_surface``)."""
     rm, rep = apply(body, betas, rotmats, transl, obj_rot, obj_transl, lp, lean_torso=lean)
     w = rep.pop("weight")
     moved = [0, 0]
@@ -608,7 +655,13 @@ def lock(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
         if not any(rep2["unsunk_frames"]):
             break
         moved = [max(a, b) for a, b in zip(moved, rep2["unsunk_frames"])]
-    return rm, {**rep, "unsunk_frames": moved}
+    lifted = [0, 0]
+    if surface_points is not None:
+        from .resting_surface import lift_above
+
+        rm, rep3 = lift_above(body, betas, rm, transl, obj_rot, obj_transl, sdf, np.asarray(surface_points), w)
+        lifted = rep3["lifted_frames"]
+    return rm, {**rep, "unsunk_frames": moved, "lifted_frames": lifted}
 
 
 def lock_result(scene, res, cancel=None, settle_gap: float | None = 0.001, support: int = 15,
@@ -627,6 +680,6 @@ def lock_result(scene, res, cancel=None, settle_gap: float | None = 0.001, suppo
         lp = plan(scene.body, scene.betas, res.rotmats[i], res.transl[i], scene.obj_rot, scene.obj_transl, scene.sdf,
                   scene.hand_ids, settle_gap=settle_gap, support=support, close=closer)
         res.rotmats[i], _ = lock(scene.body, scene.betas, res.rotmats[i], res.transl[i], scene.obj_rot,
-                                 scene.obj_transl, scene.sdf, lp, lean=lean)
+                                 scene.obj_transl, scene.sdf, lp, lean=lean, surface_points=scene.geom.surface_points)
         plans.append(lp)
     return plans

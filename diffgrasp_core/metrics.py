@@ -57,6 +57,7 @@ class MotionGeometry:
     fps: float = 15.0
     grid: object = None  # optional SDFGrid: exact distances are computed only where it reads < 3 cm
     hand_parts: tuple | None = None  # (left, right) part labels of hand_ids' vertices (body.hand_parts)
+    poses: np.ndarray | None = None  # (T, 55, 3) axis-angle joint rotations (for the joint-range checks)
 
     def sdf(self, local: np.ndarray) -> np.ndarray:
         """Signed distance of object-frame points (N, 3): exact (libigl) near the surface; where
@@ -336,4 +337,46 @@ def hold_metrics(m: MotionGeometry) -> dict[str, float]:
         raise ValueError("hold_metrics needs the hands' part labels (MotionGeometry.hand_parts)")
     locals_ = [m.to_object(m.vertices[:, ids]) for ids in m.hand_ids]
     hf = hold_frames(m.hand_sdf(), locals_, m.hand_parts, m.obj_rot, exact_normals(m.obj))
-    return hold_summary(hf, need_hand_frames(m.obj_rot, m.obj_transl))
+    need = need_hand_frames(m.obj_rot, m.obj_transl)
+    out = hold_summary(hf, need)
+    out["hands_through_surface_mm"] = resting_surface_depth(m, need)
+    if m.poses is not None:
+        out.update(wrist_range(m.poses))
+    return out
+
+
+def resting_surface_depth(m: MotionGeometry, need: np.ndarray, reach: float = 0.10) -> float:
+    """mm: the deepest a hand vertex goes below the surface the object rests on, over the frames it
+    rests (still, not needing a hand) above the floor: the plane at its lowest point, for hand
+    vertices within ``reach`` of the object and of its footprint (the table's extent is not
+    known; near the object it surely is table)."""
+    rest = ~need & ~moving_frames(m.obj_rot, m.obj_transl)
+    deepest = 0.0
+    pts = m.obj.surface_points
+    hands = np.concatenate(m.hand_ids)
+    sd = np.concatenate(m.hand_sdf(), 1)  # (T, n) in the order of ``hands``
+    for t in np.flatnonzero(rest):
+        w = pts @ m.obj_rot[t].T + m.obj_transl[t]
+        z0 = float(w[:, 2].min())
+        if z0 < 0.005:
+            continue  # on the floor (the floor metric covers it)
+        lo, hi = w[:, :2].min(0) - reach, w[:, :2].max(0) + reach
+        v = m.vertices[t, hands]
+        # near the object (a hand hanging far below a table's edge is not through its top)
+        inside = np.all((v[:, :2] >= lo) & (v[:, :2] <= hi), axis=1) & (sd[t] < reach)
+        if inside.any():
+            deepest = max(deepest, float(z0 - v[inside, 2].min()))
+    return max(deepest, 0.0) * 1000
+
+
+def wrist_range(poses: np.ndarray) -> dict[str, float]:
+    """Wrist and forearm against their anatomical range (``body.joint_range``): the share (%) of
+    (frame, hand) pairs beyond it and the largest excess (degrees)."""
+    from .body.joint_range import wrist_excess
+    from .rotations import axis_angle_to_matrix
+
+    import torch
+
+    R = axis_angle_to_matrix(torch.as_tensor(np.asarray(poses, np.float64).reshape(len(poses), -1, 3))).numpy()
+    ex = np.stack([wrist_excess(R, s) for s in ("left", "right")], 1)  # (T, 2)
+    return {"wrist_out_of_range_pct": float((ex > 0).mean() * 100), "wrist_excess_max_deg": float(ex.max(initial=0.0))}

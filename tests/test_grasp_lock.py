@@ -78,7 +78,7 @@ def test_lock_makes_the_hand_follow_the_object_and_changes_nothing_else(scene):
     body, rm, tr, R, t, sdf, ids = scene
     # (support=0: the fixture's object jumps 40 cm between frames 5 and 6, which would read as
     # a moving object to hold at frame 5)
-    lp = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t, sdf, ids, support=0)
+    lp = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t, sdf, ids, support=0, shape_frames=0)
     assert lp.segments[0] == []
     (a, z, k), = lp.segments[1]
     assert a == 6 and z == 23 and a <= k <= z
@@ -191,14 +191,14 @@ def test_extend_to_support_gives_an_unheld_moving_object_to_the_hand_next_to_it(
     assert out[5:16, 1].all() and not out[16:, 1].any() and not out[:, 0].any()
     assert grasp_lock.extend_to_support(near, need, max_frames=3)[5:14, 1].all()
     assert not grasp_lock.extend_to_support(near, need, max_frames=3)[14, 1]
-    # a hand-over with a gap: each hand takes its half
+    # a hand-over with a gap: the receiving hand takes its second half, the releasing one all of it
     near = np.zeros((T, 2), bool)
     near[0:6, 0] = True
     near[12:20, 1] = True
     need = np.zeros(T, bool)
     need[0:20] = True
     out = grasp_lock.extend_to_support(near, need)
-    assert out[0:9, 0].all() and not out[9:, 0].any()
+    assert out[0:12, 0].all() and not out[12:, 0].any()
     assert out[9:20, 1].all() and not out[:9, 1].any()
     # a gap inside one hand's hold is joined; a still object is never forced
     near = np.zeros((T, 2), bool)
@@ -232,7 +232,7 @@ def test_plan_holds_on_while_the_object_still_moves(scene):
 
 def test_lock_leans_the_torso_where_the_arm_alone_cannot_reach(scene):
     body, rm, tr, R, t, sdf, ids = scene
-    lp = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t, sdf, ids, support=0)
+    lp = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t, sdf, ids, support=0, shape_frames=0)
     J = fmt.JOINT_INDEX
     with torch.no_grad():
         P = body(rm, torch.zeros(1, 10), tr).joints
@@ -268,7 +268,7 @@ def test_lock_leans_the_torso_where_the_arm_alone_cannot_reach(scene):
 
 def test_lean_works_inside_inference_mode(scene):
     body, rm, tr, R, t, sdf, ids = scene
-    lp = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t, sdf, ids, support=0)
+    lp = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t, sdf, ids, support=0, shape_frames=0)
     t_far = t.clone()
     t_far[12:, 1] -= 0.12  # beyond the arm's reach: the torso must lean
     out, rep = grasp_lock.apply(body, torch.zeros(10), rm, tr, R, t_far, lp)
@@ -276,3 +276,20 @@ def test_lean_works_inside_inference_mode(scene):
         out2, rep2 = grasp_lock.apply(body, torch.zeros(10), rm, tr, R, t_far, lp)
     assert rep["leaned_frames"] > 0 and rep2["leaned_frames"] == rep["leaned_frames"]
     assert torch.allclose(out, out2)
+
+
+def test_the_hand_opens_before_a_hold_and_after_it_only_the_fingers_move():
+    T = 40
+    w = grasp_lock.opening_weights(T, {0: [], 1: [(15, 24, 20)]}, ramp=4, shape_frames=5)
+    assert (w[:, 0] == 0).all()
+    assert (w[:5, 1] == 0).all() and (w[35:, 1] == 0).all()  # beyond ramp + shape frames: untouched
+    assert (w[11:15, 1] == 1).all() and (w[25:29, 1] == 1).all()  # under the ramps: fully open
+    assert (np.diff(w[5:12, 1]) >= 0).all() and (np.diff(w[28:36, 1]) <= 0).all()  # eases in and out
+    rm = torch.eye(3, dtype=torch.float64).repeat(T, 55, 1, 1)
+    rm[:, list(fmt.RIGHT_HAND_JOINTS)] = axis_angle_to_matrix(torch.tensor([0.0, 0.0, 1.2], dtype=torch.float64))
+    out = grasp_lock._open_fingers(rm, w)
+    other = [j for j in range(55) if j not in fmt.RIGHT_HAND_JOINTS]
+    assert torch.equal(out[:, other], rm[:, other])
+    assert torch.equal(out[:5], rm[:5])
+    opened = torch.as_tensor(grasp_lock.open_hand_rotmats("right"))
+    assert torch.allclose(out[12][list(fmt.RIGHT_HAND_JOINTS)], opened, atol=1e-6)

@@ -207,3 +207,52 @@ def test_a_candidate_that_does_not_hold_never_ranks_first():
           {"score": 2.0, "hold_ratio": 0.95, "held_left": 0.0, "held_right": 0.9}]
     assert rank_candidates(sc)[0] == [2, 1, 0]
     assert rank_candidates(sc, "left")[0] == [1, 0, 2]  # the chosen hand first, then holding
+
+
+def test_wrist_range_reads_flexion_deviation_and_twist():
+    from diffgrasp_core.body import smplx_format as fmt
+    from diffgrasp_core.body.joint_range import wrist_angles, wrist_excess
+    from diffgrasp_core.metrics import wrist_range
+    from diffgrasp_core.rotations import axis_angle_to_matrix
+
+    T = 4
+    aa = np.zeros((T, 55, 3))
+    aa[1, fmt.RIGHT_WRIST] = [0, 0, np.radians(60)]  # right: +z bends the fingers to the palm (flexion)
+    aa[2, fmt.RIGHT_WRIST] = [0, np.radians(40), 0]  # right: +y turns them to the thumb (radial), beyond 20
+    aa[3, fmt.RIGHT_WRIST] = [-np.radians(50), 0, 0]  # twist about the forearm
+    aa[3, fmt.JOINT_INDEX["right_elbow"]] = [-np.radians(45), 0, 0]  # and more at the elbow: 95 in all
+    R = axis_angle_to_matrix(torch.as_tensor(aa)).numpy()
+    a = wrist_angles(R, "right")
+    assert a["flexion"][1] == pytest.approx(60, abs=0.1) and a["deviation"][2] == pytest.approx(40, abs=0.1)
+    assert abs(a["twist"][3]) == pytest.approx(95, abs=0.1)
+    ex = wrist_excess(R, "right")
+    assert ex[0] == 0 and ex[1] == 0 and ex[2] == pytest.approx(20, abs=0.1) and ex[3] == pytest.approx(15, abs=0.1)
+    aa_l = np.zeros((1, 55, 3))
+    aa_l[0, fmt.LEFT_WRIST] = [0, 0, -np.radians(60)]  # the left hand flexes about -z
+    assert wrist_angles(axis_angle_to_matrix(torch.as_tensor(aa_l)).numpy(), "left")["flexion"][0] == pytest.approx(60, abs=0.1)
+    r = wrist_range(aa)
+    assert r["wrist_out_of_range_pct"] == pytest.approx(2 / 8 * 100) and r["wrist_excess_max_deg"] == pytest.approx(20, abs=0.1)
+
+
+def test_hands_through_a_resting_surface_are_measured():
+    import trimesh
+
+    from diffgrasp_core.metrics import MotionGeometry, resting_surface_depth
+
+    g = _obj(trimesh.creation.box((0.1, 0.1, 0.1)), "box")
+    T = 6
+    R = np.tile(np.eye(3), (T, 1, 1))
+    t = np.zeros((T, 3))
+    t[:, 2] = 0.8  # on a table top at 0.75 m (its lowest point)
+    t[3:, 2] = 0.8 + np.arange(1, 4) * 0.05  # lifted from frame 3
+    V = np.zeros((T, 4, 3))
+    V[:, :2] = [0.08, 0.0, 0.73]  # 2 cm under the table top, beside the box
+    V[:, 2:] = [2.0, 0.0, 0.70]  # far from it (no table known there)
+    V[:, 3] = [0.0, 0.0, 0.40]  # under the box's footprint but 35 cm below it (a hand hanging by a leg)
+    mg = MotionGeometry(np.zeros((T, 55, 3)), V, (np.array([0, 2]), np.array([1, 3])), g, R, t)
+    need = need_hand_frames(R, t)
+    assert resting_surface_depth(mg, need) == pytest.approx(20.0, abs=0.5)
+    V[:, :2, 2] = 0.76
+    mg._hand_sdf = None
+    del mg._hand_sdf
+    assert resting_surface_depth(mg, need) == 0.0

@@ -23,6 +23,7 @@ FINGERS = ("index", "middle", "pinky", "ring", "thumb")  # SMPL-X order within a
 LIMITS = {"index": (1.45, 1.75, 1.2), "middle": (1.45, 1.75, 1.2), "ring": (1.45, 1.75, 1.2),
           "pinky": (1.45, 1.75, 1.2), "thumb": (1.0, 0.9, 1.1)}
 RELAXED = (0.84, 1.08, 0.6)
+PRE_SHAPE = np.array([0.15, 0.15, 0.1] * 4 + [-0.2, 0.1, 0.1])  # the open hand of an approach, thumb out
 CONTACT = 0.0015
 
 
@@ -261,7 +262,7 @@ def synthesize_grasp(hand: HandGeometry, sdf: SDFGrid, extent: np.ndarray, kind:
             active = FINGERS
         else:
             raise ValueError(f"unknown grasp kind {kind!r}")
-        pre = np.array([0.15, 0.15, 0.1] * 4 + [-0.2, 0.1, 0.1])  # thumb open
+        pre = PRE_SHAPE.copy()
         # two palms on one object: a few mm of clearance absorb the second hand's IK error
         t = place_along_normal(hand, sdf, R, target, n, theta=pre, clearance=0.004 if kind == "press" else 0.001,
                                obstacle=obstacle)
