@@ -293,3 +293,38 @@ def test_the_hand_opens_before_a_hold_and_after_it_only_the_fingers_move():
     assert torch.equal(out[:5], rm[:5])
     opened = torch.as_tensor(grasp_lock.open_hand_rotmats("right"))
     assert torch.allclose(out[12][list(fmt.RIGHT_HAND_JOINTS)], opened, atol=1e-6)
+
+
+def test_a_hand_through_the_table_a_resting_object_stands_on_is_lifted_out(scene):
+    """The box rests still (no hand needed) on a table whose top is just above the hand's lowest
+    vertex: the hand is lifted until clear; nothing else moves; a box on the floor changes nothing."""
+    import trimesh
+
+    from diffgrasp_core.geometry import object_from_arrays
+    from diffgrasp_core.resting_surface import ALLOW, lift_above
+
+    body, rm, tr = scene[0], scene[1], scene[2]
+    T = rm.shape[0]
+    hand = body.vertex_set("right_hand")
+    with torch.no_grad():
+        v = body(rm, torch.zeros(1, 10), tr, vertices=hand).vertices
+    low = float(v[0, :, 2].min())
+    box = trimesh.creation.box((0.06, 0.06, 0.06))
+    box.apply_translation([0, 0, 0.03])  # base at its origin
+    g = object_from_arrays(box.vertices, box.faces, "box")
+    sdf = g.sdf_grid(48)
+    P = v[0].double().mean(0).numpy()
+    R = torch.eye(3, dtype=torch.float64).repeat(T, 1, 1)
+    t = torch.zeros(T, 3, dtype=torch.float64)
+    t[:] = torch.as_tensor([P[0] + 0.05, P[1], low + 0.02])  # beside the hand, standing 2 cm above its lowest point
+    out, rep = lift_above(body, torch.zeros(10), rm, tr, R.float(), t.float(), sdf, g.surface_points)
+    assert rep["lifted_frames"][1] == T and rep["lifted_frames"][0] == 0
+    with torch.no_grad():
+        v2 = body(out, torch.zeros(1, 10), tr, vertices=hand).vertices
+    assert float(v2[:, :, 2].min()) > low + 0.02 - ALLOW - 5e-4
+    J = fmt.JOINT_INDEX
+    moved = {J["right_shoulder"], J["right_elbow"], fmt.RIGHT_WRIST}
+    assert torch.equal(out[:, [j for j in range(55) if j not in moved]], rm[:, [j for j in range(55) if j not in moved]])
+    t[:, 2] = 0.0  # on the floor: nothing to do
+    out, rep = lift_above(body, torch.zeros(10), rm, tr, R.float(), t.float(), sdf, g.surface_points)
+    assert rep["lifted_frames"] == [0, 0] and torch.equal(out, rm)
