@@ -25,7 +25,7 @@ import torch
 from .body.hand_parts import hand_part_labels
 from .data.hand import FINGERS, PRE_SHAPE, HandGeometry, _to_obj, close_fingers, joint_axes, rest_frame
 from .grasp_lock import depenetrate
-from .metrics import exact_normals, hold_frames
+from .metrics import exact_near, exact_normals, hold_frames
 from .rotations import axis_angle_to_matrix
 
 SURFACE_ALLOW = 0.003  # m: how far below a resting surface's plane a hand vertex may be
@@ -56,6 +56,7 @@ class HandCloser:
         self.labels = [hand_part_labels(body, s) for s in side_names]
         self.axes = [torch.as_tensor(joint_axes(s), dtype=torch.float32) for s in side_names]
         self.normal_fn = exact_normals(geom)  # as the hold measure's (the grid's round off edges)
+        self.geom = geom
 
     def finger_rotmats(self, h: int, theta: np.ndarray) -> np.ndarray:
         """(15,) flexion angles -> (15, 3, 3) local finger rotations."""
@@ -67,14 +68,13 @@ class HandCloser:
         vertices (or None)? Also the number of its parts touching."""
         sds = [np.ones((1, len(self.labels[0]))), np.ones((1, len(self.labels[1])))]
         locs = [np.zeros((1, len(self.labels[0]), 3)), np.zeros((1, len(self.labels[1]), 3))]
-        with torch.no_grad():
-            sds[h] = self.sdf.query(torch.as_tensor(pts, dtype=torch.float32)).numpy()[None]
-        locs[h] = pts[None]
-        if other is not None:
-            o = 1 - h
+        for hh, p in ((h, pts), (1 - h, other)):
+            if p is None:
+                continue
             with torch.no_grad():
-                sds[o] = self.sdf.query(torch.as_tensor(other, dtype=torch.float32)).numpy()[None]
-            locs[o] = other[None]
+                d = self.sdf.query(torch.as_tensor(p, dtype=torch.float32)).numpy()
+            sds[hh] = exact_near(d, p, self.geom)[None]  # contact in millimetres, as the hold measure's
+            locs[hh] = p[None]
         hf = hold_frames(sds, locs, self.labels, np.eye(3)[None], self.normal_fn)
         return bool(hf["held"][0]), int(hf["touching"][0, h].sum())
 
@@ -343,7 +343,7 @@ def plan_closer(scene, search: bool = True):
         stats["segments"] += 1
         if closer.holds_as_is(h, rel_rot, rel_pos, fingers, obstacle, other):
             stats["held"] += 1
-            return None  # the network's hand already holds: kept as it is
+            return "keep"  # the network's hand already holds: kept as it is
         if obstacle is not None:  # through the resting surface: the same hand lifted clear of it, if that holds
             lift = closer.lift_clear(h, rel_rot, rel_pos, fingers, obstacle)
             if lift is not None:
@@ -353,7 +353,7 @@ def plan_closer(scene, search: bool = True):
                     stats["moved"] += 1
                     return rel_rot, rel_pos, fingers
         c = closer.close(h, rel_rot, rel_pos, obstacle=obstacle, other=other, search=search)
-        if not c.holds:  # nothing found that holds: the network's hand is kept
+        if not c.holds:  # nothing found that holds: the lock takes its own anchor
             stats["tried"] += c.tried
             return None
         stats["held"] += int(c.holds)
@@ -362,5 +362,6 @@ def plan_closer(scene, search: bool = True):
         return c.rel_rot, c.rel_pos, c.fingers
 
     close.stats = stats
+    close.geom = scene.geom
     close.normal_fn = closer.normal_fn
     return close

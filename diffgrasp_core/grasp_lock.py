@@ -183,7 +183,8 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
     extended over where the object moves with no hand on it (``extend_to_support``; 0: not).
     ``close(h, first, last, anchor, rel_rot, rel_pos, fingers, other)``
     (``finger_closure.plan_closer``) replaces each segment's anchor hand (fingers (15, 3, 3)) by a
-    closed, holding one, (rel_rot, rel_pos, fingers), or keeps it (None); ``other`` is the other
+    closed, holding one, (rel_rot, rel_pos, fingers), keeps it ("keep": it holds), or finds none that
+    holds (None: the anchor is then the one chosen without preferring holding frames); ``other`` is the other
     hand's object-frame vertices at the anchor frame where it is on the object all along, else None."""
     T = rotmats.shape[0]
     b = betas.reshape(1, -1).float()
@@ -207,22 +208,22 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
         if support > 0:  # only a moving object needs a hand (a still one may rest on a higher surface)
             held = extend_to_support(near, moving_frames(Rt.double().numpy(), tt.double().numpy()), support)
         rest = body.rest_joints(b)[0]
-        holding = (_holding(body, getattr(close, "normal_fn", None) or grid_normals(sdf), locals_, ds, hand_sets, Rt)
-                   if close is not None else None)
+        holding = (_holding(body, getattr(close, "normal_fn", None) or grid_normals(sdf), locals_, ds, hand_sets, Rt,
+                            getattr(close, "geom", None)) if close is not None else None)
         for h in (0, 1):
             out, local, d = outs[h], locals_[h], ds[h]
             nh = len(hand_sets[h])
             deepest = (-d[:, :nh].min(1).values).clamp_min(0).numpy()
             fit = d[:, nh:].abs().clamp_max(0.02).mean(1).numpy()
-            score = 2 * deepest + fit
-            if holding is not None:  # frames where this hand holds (alone or with the other) anchor first
+            score0 = score = 2 * deepest + fit
+            if holding is not None:  # frames where this hand holds (alone) anchor first
                 score = score + 1.0 * ~holding[h]
             rr, rp = _wrist_in_object(out, h, Rt, tt)
             ff = rotmats[:, FINGERS[h]].numpy()
 
             shift_at = {}  # anchor frame -> its shift (the reach check below re-segments)
 
-            def anchors(mask):  # segments of the mask that hold the hand on the object somewhere, their anchors
+            def anchors(mask, score=score):  # segments of the mask that hold the hand on the object somewhere, their anchors
                 found = []
                 for a, z in segments(mask, gap, min_len):
                     if not near[a:z + 1, h].any():
@@ -268,12 +269,17 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
             a_fing = np.stack([ff[k] for k in centres])
             if close is not None:
                 o = 1 - h
+                plain = {(a, z): (k, sh) for a, z, k, sh in anchors(mask, score0)}  # the anchors without the hold bonus
                 for s_i, (a, z, k) in enumerate(segs[h]):
                     # the other hand counts only where it holds all along (not in a hand-over)
                     both = near[k, o] and near[a:z + 1, o].mean() > 0.9
                     other = locals_[o][k, :len(hand_sets[o])].double().numpy() if both else None
                     got = close(h, a, z, k, a_rot[s_i], a_pos[s_i], a_fing[s_i], other)
-                    if got is not None:
+                    if got is None and (a, z) in plain:  # nothing holds there: the anchor the lock takes without closing
+                        k0, sh0 = plain[(a, z)]
+                        a_rot[s_i], a_pos[s_i], a_fing[s_i] = rr[k0], rp[k0] + sh0, ff[k0]
+                        segs[h][s_i] = (a, z, k0)
+                    elif got is not None and not isinstance(got, str):
                         a_rot[s_i], a_pos[s_i], a_fing[s_i] = got
             rel_rot[:, h] = a_rot[nearest]
             rel_pos[:, h] = a_pos[nearest]
@@ -281,23 +287,26 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
     return LockPlan(weight, rel_rot, rel_pos, fingers, segs, opening_weights(T, segs, ramp, shape_frames))
 
 
-def _holding(body, nf, locals_, ds, hand_sets, Rt) -> dict:
-    """{hand: (T,) bool} frames where that hand holds the object by the hold measure
-    (``metrics.hold_frames`` with the normals ``nf``), alone or with the other hand."""
+def _holding(body, nf, locals_, ds, hand_sets, Rt, geom=None) -> dict:
+    """{hand: (T,) bool} frames where that hand alone holds the object by the hold measure
+    (``metrics.hold_frames`` with the normals ``nf``). (Not with the other hand's help: an anchor
+    taken in a hand-over, where the two hands hold together, would not hold once the other lets go.)"""
     from .body.hand_parts import hand_parts
     from .metrics import hold_frames
 
     labels = hand_parts(body)
-    sds = [ds[h][:, :len(hand_sets[h])].numpy() for h in (0, 1)]
     locs = [locals_[h][:, :len(hand_sets[h])].double().numpy() for h in (0, 1)]
+    sds = [ds[h][:, :len(hand_sets[h])].numpy() for h in (0, 1)]
+    if geom is not None:
+        from .metrics import exact_near
+
+        sds = [exact_near(sds[h], locs[h], geom) for h in (0, 1)]
     R = Rt.double().numpy()
-    both = hold_frames(sds, locs, labels, R, nf)
     out = {}
     for h in (0, 1):
         alone = [sds[0], sds[1]]
         alone[1 - h] = np.ones_like(alone[1 - h])
-        hf = hold_frames(alone, locs, labels, R, nf)
-        out[h] = hf["held"] | (both["held"] & both["touching"][:, h].any(1))
+        out[h] = hold_frames(alone, locs, labels, R, nf)["held"]
     return out
 
 

@@ -293,6 +293,17 @@ def hold_summary(hf: dict, need: np.ndarray) -> dict[str, float]:
     return out
 
 
+def exact_near(d: np.ndarray, pts: np.ndarray, obj: ObjectGeometry, band: float = 0.01) -> np.ndarray:
+    """Grid distances d (...,) of object-frame points pts (..., 3) with the exact distance where
+    the grid reads within ``band`` of the surface (contact is decided in millimetres: a 64^3 grid
+    over a thin object is centimetres coarse)."""
+    out = np.array(d, dtype=np.float64, copy=True)
+    near = out < band
+    if near.any():
+        out[near] = obj.exact_sdf(np.asarray(pts)[near])
+    return out
+
+
 def exact_normals(obj: ObjectGeometry):
     """A ``normal_fn`` for ``hold_frames``: the outward normal of the nearest triangle (libigl)."""
     v, f = obj.vertices, obj.faces

@@ -436,12 +436,13 @@ def _hold_ratio(scene: Scene, sds: list, locals_: list) -> float:
     """The hold measure's held ratio (metrics.hold_frames, the metric's exact normals) of one
     candidate at 15 Hz: hand vertices' distances [(L, n_h)] and object-frame positions."""
     from .body.hand_parts import hand_parts
-    from .metrics import exact_normals, hold_frames, need_hand_frames
+    from .metrics import exact_near, exact_normals, hold_frames, need_hand_frames
 
     R = scene.obj_rot.double().numpy()
     need = need_hand_frames(R, scene.obj_transl.double().numpy())
     if not need.any():
         return 1.0
+    sds = [exact_near(d, p, scene.geom) for d, p in zip(sds, locals_)]  # contact in millimetres
     hf = hold_frames(sds, locals_, hand_parts(scene.body), R, exact_normals(scene.geom))
     return float(hf["held"][need].mean())
 
