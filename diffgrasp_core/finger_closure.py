@@ -178,7 +178,13 @@ class HandCloser:
         d = np.linalg.norm(v, axis=-1)
         along = np.einsum("psc,pc->ps", v, -N[P1]) / np.maximum(d, 1e-9)  # p2 straight across, inward
         opp = np.einsum("sc,pc->ps", N, N[P1])
-        score = np.where((along > 0.9) & (opp < -0.8) & (d > 0.004) & (d < 0.075), d, np.inf)
+        valid = (along > 0.9) & (opp < -0.8) & (d > 0.004) & (d < 0.075)
+        pi, si = np.nonzero(valid)
+        if len(pi):  # the pinch closes across the object, not across a groove or a gap between two parts
+            mid = torch.as_tensor((S[P1[pi]] + S[si]) / 2, dtype=torch.float32)
+            with torch.no_grad():
+                valid[pi, si] = self.sdf.query(mid).numpy() < -0.001
+        score = np.where(valid, d, np.inf)
         j = score.argmin(1)
         keep = np.isfinite(score[np.arange(len(P1)), j])
         pairs = [(S[a], S[b], float(d[i, b])) for i, (a, b) in enumerate(zip(P1, j)) if keep[i]]
@@ -194,7 +200,7 @@ class HandCloser:
             ap = float(np.linalg.norm(ip - tp))
             ul = (ip - tp) / ap
             for p1, p2, dist in pairs:
-                if not dist + 0.01 < ap < dist + 0.045:
+                if not dist + 0.008 < ap < dist + 0.045:
                     continue
                 for thumb, index in ((p1, p2), (p2, p1)):
                     u = (index - thumb) / dist
@@ -270,9 +276,10 @@ class HandCloser:
                 yield g.R_ow, g.t_ow + o, axis_angle_to_matrix(torch.as_tensor(g.fingers)).numpy()
 
 
-# pinch pre-shapes: index and middle flexed (apertures ~8, ~6.5 and ~5.5 cm to the thumb), ring and
-# little relaxed, the thumb straight out
-PINCH_SHAPES = [np.array([f, 0.8 * f, 0.5 * f] * 2 + [0.84, 1.08, 0.6] * 2 + [0.0, 0.0, 0.0]) for f in (0.3, 0.6, 0.9)]
+# pinch pre-shapes: index and middle flexed (index-to-thumb pad apertures ~5.5, ~6.5, ~7.5 cm), or
+# nearly straight with the thumb spread (~8.4, ~8.7 cm); ring and little relaxed
+PINCH_SHAPES = [np.array([f, 0.8 * f, 0.5 * f] * 2 + [0.84, 1.08, 0.6] * 2 + [thumb, 0.0, 0.0])
+                for f, thumb in ((0.9, 0.0), (0.6, 0.0), (0.3, 0.0), (0.1, -0.3), (0.0, -0.5))]
 
 
 def _align(a: np.ndarray, b: np.ndarray) -> np.ndarray:
