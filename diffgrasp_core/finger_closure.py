@@ -211,7 +211,7 @@ class HandCloser:
                             continue
                         t = (thumb + index) / 2 - R @ ((tp + ip) / 2)
                         cost = _rot_angle(R.T @ R0) + float(np.linalg.norm(t - t0)) / 0.05
-                        cands.append((cost, R, t, shape, loc))
+                        cands.append((cost, R, t, shape, loc, thumb, index))
         if not cands:
             return
         cands.sort(key=lambda c: c[0])
@@ -230,9 +230,9 @@ class HandCloser:
                 continue
             if obstacle is not None and (obstacle(c[4] @ c[1].T + c[2]) + SURFACE_ALLOW).min() < 0:
                 continue
-            cost, R, t, shape, _ = c
-            theta = close_fingers(hand, self.sdf, R, t, active_fingers=("thumb", "index", "middle"), start=shape.copy(),
-                                  obstacle=obstacle)
+            cost, R, t, shape, _, thumb_pt, index_pt = c
+            theta, t = self._place_pads(h, R, t, shape, thumb_pt, index_pt)
+            theta = close_fingers(hand, self.sdf, R, t, active_fingers=("middle",), start=theta, obstacle=obstacle)
             fingers = self.finger_rotmats(h, theta)
             p = self._points(h, R, t, fingers)
             closed += 1
@@ -243,6 +243,46 @@ class HandCloser:
                 return
             if closed >= max_close:
                 return
+
+    def _place_pads(self, h: int, R: np.ndarray, t: np.ndarray, shape: np.ndarray, thumb_pt: np.ndarray,
+                    index_pt: np.ndarray, iters: int = 40) -> tuple[np.ndarray, np.ndarray]:
+        """Flexion angles (15,) and wrist position (3,) that put the thumb's and the index's pads on
+        their two surface points (Adam on the skinned hand: pads to points, no vertex inside the
+        object, angles within the finger limits, the wrist moved at most a few centimetres)."""
+        from .data.hand import LIMITS
+
+        hand = self.hands[h]
+        lab = self.labels[h]
+        seg = torch.as_tensor(hand.segment)
+        labt = torch.as_tensor(lab)
+        pad_t = (seg == 15) & (labt == 1)
+        pad_i = (seg == 3) & (labt == 2)
+        lim = torch.as_tensor([LIMITS[f][k] for f in FINGERS for k in range(3)], dtype=torch.float32)
+        free = torch.zeros(15, dtype=torch.bool)
+        free[[0, 1, 2, 12, 13, 14]] = True  # index and thumb
+        th0 = torch.as_tensor(shape, dtype=torch.float32)
+        dth = torch.zeros(15, requires_grad=True)
+        dt = torch.zeros(3, requires_grad=True)
+        Rt = torch.as_tensor(R, dtype=torch.float32)
+        t_ = torch.as_tensor(t, dtype=torch.float32)
+        tp = torch.as_tensor(thumb_pt, dtype=torch.float32)
+        ip = torch.as_tensor(index_pt, dtype=torch.float32)
+        opt = torch.optim.Adam([{"params": [dth], "lr": 0.05}, {"params": [dt], "lr": 0.002}])
+        K = fmt_num_joints()
+        for _ in range(iters):
+            th = torch.minimum(torch.maximum(th0 + dth * free, torch.full_like(lim, -0.5)), lim)
+            rm = torch.eye(3).expand(1, K, 3, 3).clone()
+            rm[0, hand.joints] = axis_angle_to_matrix(th[:, None] * self.axes[h])
+            v = hand.body(rm, hand.betas, vertices=hand.ids).vertices[0] - hand.wrist_rest
+            w = v @ Rt.T + t_ + dt
+            loss = ((w[pad_t].mean(0) - tp).pow(2).sum() + (w[pad_i].mean(0) - ip).pow(2).sum()) / 0.01 ** 2
+            loss = loss + (torch.relu(-self.sdf.query(w)) / 0.002).pow(2).sum() + (dt / 0.03).pow(2).sum()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            th = torch.minimum(torch.maximum(th0 + dth * free, torch.full_like(lim, -0.5)), lim)
+        return th.numpy().astype(np.float64), np.asarray(t, np.float64) + dt.detach().numpy()
 
     def _generator_grasps(self, h: int, R0: np.ndarray, t0: np.ndarray, obstacle, tries: int = 3):
         """(R, t, fingers (15, 3, 3)) grasps of the data generator's kinds for this object's size
@@ -280,6 +320,12 @@ class HandCloser:
 # nearly straight with the thumb spread (~8.4, ~8.7 cm); ring and little relaxed
 PINCH_SHAPES = [np.array([f, 0.8 * f, 0.5 * f] * 2 + [0.84, 1.08, 0.6] * 2 + [thumb, 0.0, 0.0])
                 for f, thumb in ((0.9, 0.0), (0.6, 0.0), (0.3, 0.0), (0.1, -0.3), (0.0, -0.5))]
+
+
+def fmt_num_joints() -> int:
+    from .body import smplx_format as fmt
+
+    return fmt.NUM_JOINTS
 
 
 def _align(a: np.ndarray, b: np.ndarray) -> np.ndarray:
