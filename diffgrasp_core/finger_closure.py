@@ -158,7 +158,7 @@ class HandCloser:
         aa = matrix_to_axis_angle(torch.as_tensor(np.asarray(fingers), dtype=torch.float64)).float()
         return _to_obj(self.hands[h].local_aa(aa[None]), R, t)[0].numpy()
 
-    def _pinch_grasps(self, h: int, R0: np.ndarray, t0: np.ndarray, obstacle, other, radius: float = 0.09,
+    def _pinch_grasps(self, h: int, R0: np.ndarray, t0: np.ndarray, obstacle, other, radius: float = 0.11,
                       max_close: int = 6):
         """Holding (R, t, fingers) pinches near the network's hand: pairs of surface points with
         opposing normals (thumb on one, index and middle on the other) within reach of its palm,
@@ -178,7 +178,7 @@ class HandCloser:
         d = np.linalg.norm(v, axis=-1)
         along = np.einsum("psc,pc->ps", v, -N[P1]) / np.maximum(d, 1e-9)  # p2 straight across, inward
         opp = np.einsum("sc,pc->ps", N, N[P1])
-        valid = (along > 0.9) & (opp < -0.8) & (d > 0.004) & (d < 0.075)
+        valid = (along > 0.9) & (opp < -0.8) & (d > 0.004) & (d < 0.1)
         pi, si = np.nonzero(valid)
         if len(pi):  # the pinch closes across the object, not across a groove or a gap between two parts
             mid = torch.as_tensor((S[P1[pi]] + S[si]) / 2, dtype=torch.float32)
@@ -232,7 +232,8 @@ class HandCloser:
                 continue
             cost, R, t, shape, _, thumb_pt, index_pt = c
             theta, t = self._place_pads(h, R, t, shape, thumb_pt, index_pt)
-            theta = close_fingers(hand, self.sdf, R, t, active_fingers=("middle",), start=theta, obstacle=obstacle)
+            theta = close_fingers(hand, self.sdf, R, t, active_fingers=("middle", "ring", "pinky"), start=theta,
+                                  obstacle=obstacle)
             fingers = self.finger_rotmats(h, theta)
             p = self._points(h, R, t, fingers)
             closed += 1
@@ -248,41 +249,38 @@ class HandCloser:
                     index_pt: np.ndarray, iters: int = 40) -> tuple[np.ndarray, np.ndarray]:
         """Flexion angles (15,) and wrist position (3,) that put the thumb's and the index's pads on
         their two surface points (Adam on the skinned hand: pads to points, no vertex inside the
-        object, angles within the finger limits, the wrist moved at most a few centimetres)."""
+        object, angles within the finger limits, the wrist moved at most a few centimetres). Works
+        inside a caller's ``no_grad`` (the lock plans under it)."""
+        from .body import smplx_format as fmt
         from .data.hand import LIMITS
 
         hand = self.hands[h]
-        lab = self.labels[h]
-        seg = torch.as_tensor(hand.segment)
-        labt = torch.as_tensor(lab)
-        pad_t = (seg == 15) & (labt == 1)
-        pad_i = (seg == 3) & (labt == 2)
+        seg, lab = torch.as_tensor(hand.segment), torch.as_tensor(self.labels[h])
+        pad_t, pad_i = (seg == 15) & (lab == 1), (seg == 3) & (lab == 2)
         lim = torch.as_tensor([LIMITS[f][k] for f in FINGERS for k in range(3)], dtype=torch.float32)
         free = torch.zeros(15, dtype=torch.bool)
         free[[0, 1, 2, 12, 13, 14]] = True  # index and thumb
         th0 = torch.as_tensor(shape, dtype=torch.float32)
-        dth = torch.zeros(15, requires_grad=True)
-        dt = torch.zeros(3, requires_grad=True)
-        Rt = torch.as_tensor(R, dtype=torch.float32)
-        t_ = torch.as_tensor(t, dtype=torch.float32)
-        tp = torch.as_tensor(thumb_pt, dtype=torch.float32)
-        ip = torch.as_tensor(index_pt, dtype=torch.float32)
-        opt = torch.optim.Adam([{"params": [dth], "lr": 0.05}, {"params": [dt], "lr": 0.002}])
-        K = fmt_num_joints()
-        for _ in range(iters):
-            th = torch.minimum(torch.maximum(th0 + dth * free, torch.full_like(lim, -0.5)), lim)
-            rm = torch.eye(3).expand(1, K, 3, 3).clone()
-            rm[0, hand.joints] = axis_angle_to_matrix(th[:, None] * self.axes[h])
-            v = hand.body(rm, hand.betas, vertices=hand.ids).vertices[0] - hand.wrist_rest
-            w = v @ Rt.T + t_ + dt
-            loss = ((w[pad_t].mean(0) - tp).pow(2).sum() + (w[pad_i].mean(0) - ip).pow(2).sum()) / 0.01 ** 2
-            loss = loss + (torch.relu(-self.sdf.query(w)) / 0.002).pow(2).sum() + (dt / 0.03).pow(2).sum()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-        with torch.no_grad():
-            th = torch.minimum(torch.maximum(th0 + dth * free, torch.full_like(lim, -0.5)), lim)
-        return th.numpy().astype(np.float64), np.asarray(t, np.float64) + dt.detach().numpy()
+        Rt, t_ = torch.as_tensor(R, dtype=torch.float32), torch.as_tensor(t, dtype=torch.float32)
+        tp, ip = torch.as_tensor(thumb_pt, dtype=torch.float32), torch.as_tensor(index_pt, dtype=torch.float32)
+
+        def angles(dth):
+            return torch.minimum(torch.maximum(th0 + dth * free, torch.full_like(lim, -0.5)), lim)
+
+        with torch.inference_mode(False), torch.enable_grad():
+            dth = torch.zeros(15, requires_grad=True)
+            dt = torch.zeros(3, requires_grad=True)
+            opt = torch.optim.Adam([{"params": [dth], "lr": 0.05}, {"params": [dt], "lr": 0.002}])
+            for _ in range(iters):
+                rm = torch.eye(3).expand(1, fmt.NUM_JOINTS, 3, 3).clone()
+                rm[0, hand.joints] = axis_angle_to_matrix(angles(dth)[:, None] * self.axes[h])
+                w = (hand.body(rm, hand.betas, vertices=hand.ids).vertices[0] - hand.wrist_rest) @ Rt.T + t_ + dt
+                loss = ((w[pad_t].mean(0) - tp).pow(2).sum() + (w[pad_i].mean(0) - ip).pow(2).sum()) / 0.01 ** 2
+                loss = loss + (torch.relu(-self.sdf.query(w)) / 0.002).pow(2).sum() + (dt / 0.03).pow(2).sum()
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+            return angles(dth).detach().numpy().astype(np.float64), np.asarray(t, np.float64) + dt.detach().numpy()
 
     def _generator_grasps(self, h: int, R0: np.ndarray, t0: np.ndarray, obstacle, tries: int = 3):
         """(R, t, fingers (15, 3, 3)) grasps of the data generator's kinds for this object's size
@@ -317,15 +315,11 @@ class HandCloser:
 
 
 # pinch pre-shapes: index and middle flexed (index-to-thumb pad apertures ~5.5, ~6.5, ~7.5 cm), or
-# nearly straight with the thumb spread (~8.4, ~8.7 cm); ring and little relaxed
-PINCH_SHAPES = [np.array([f, 0.8 * f, 0.5 * f] * 2 + [0.84, 1.08, 0.6] * 2 + [thumb, 0.0, 0.0])
-                for f, thumb in ((0.9, 0.0), (0.6, 0.0), (0.3, 0.0), (0.1, -0.3), (0.0, -0.5))]
-
-
-def fmt_num_joints() -> int:
-    from .body import smplx_format as fmt
-
-    return fmt.NUM_JOINTS
+# nearly straight with the thumb spread (~8.4, ~8.7, ~10, ~10.8 cm: a can held across); ring and little
+# relaxed, or as open as the index in the widest (they then close onto the object with the middle)
+PINCH_SHAPES = [np.array([f, 0.8 * f, 0.5 * f] * 2 + ([0.84, 1.08, 0.6] if f >= 0.3 else [f, 0.8 * f, 0.5 * f]) * 2
+                         + [thumb, 0.0, 0.0])
+                for f, thumb in ((0.9, 0.0), (0.6, 0.0), (0.3, 0.0), (0.1, -0.3), (0.0, -0.5), (0.2, -0.8), (0.3, -1.0))]
 
 
 def _align(a: np.ndarray, b: np.ndarray) -> np.ndarray:

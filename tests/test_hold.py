@@ -191,7 +191,8 @@ def test_closure_holds_from_a_wrist_near_the_object(body, shape):
     tdir = np.cross(f, n)
     R0 = np.stack([f, n, tdir], 1) @ rest_frame("right").T
     t0 = np.array([-0.12, -0.03, 0.5 * m.bounds[1][2]])
-    c = closer.close(1, R0, t0)
+    with torch.no_grad():  # as the grasp lock calls it
+        c = closer.close(1, R0, t0)
     assert c.holds, shape
     aa = matrix_to_axis_angle(torch.as_tensor(c.fingers)).float()
     pts = _to_obj(closer.hands[1].local_aa(aa[None]), c.rel_rot, c.rel_pos)[0].numpy()
