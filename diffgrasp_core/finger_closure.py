@@ -391,6 +391,14 @@ def plan_closer(scene, search: bool = True):
         if closer.holds_as_is(h, rel_rot, rel_pos, fingers, obstacle, other):
             stats["held"] += 1
             return "keep"  # the network's hand already holds: kept as it is
+        if obstacle is not None and closer.holds_as_is(h, rel_rot, rel_pos, fingers, None, other):
+            # it holds but would go through the table while the object rests there: held as it is
+            # while the object moves (before and after, the hand arrives and leaves, and the lock's
+            # surface pass keeps it above the table)
+            mv = [f for f in range(a, z + 1) if moving[f]]
+            if mv:
+                stats["held"] += 1
+                return ("span", mv[0], mv[-1])
         if obstacle is not None:  # through the resting surface: the same hand lifted clear of it, if that holds
             lift = closer.lift_clear(h, rel_rot, rel_pos, fingers, obstacle)
             if lift is not None:

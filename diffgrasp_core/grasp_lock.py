@@ -183,8 +183,11 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
     extended over where the object moves with no hand on it (``extend_to_support``; 0: not).
     ``close(h, first, last, anchor, rel_rot, rel_pos, fingers, other)``
     (``finger_closure.plan_closer``) replaces each segment's anchor hand (fingers (15, 3, 3)) by a
-    closed, holding one, (rel_rot, rel_pos, fingers), keeps it ("keep": it holds), or finds none that
-    holds (None: the anchor is then the one chosen without preferring holding frames); ``other`` is the other
+    closed, holding one, (rel_rot, rel_pos, fingers), keeps it ("keep": it holds; ("span", f, g): it
+    holds, but only frames f..g are held, e.g. those where the object is off the table the hand
+    would go through),
+    or finds none that holds (None: the anchor is then the one chosen without preferring holding
+    frames); ``other`` is the other
     hand's object-frame vertices at the anchor frame where it is on the object all along, else None."""
     T = rotmats.shape[0]
     b = betas.reshape(1, -1).float()
@@ -256,14 +259,6 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
             centres = [k for _, _, k, _ in found]
             shifts = [sh for _, _, _, sh in found]
             segs[h] = [(a, z, k) for a, z, k, _ in found]
-            # every frame takes the anchor of its nearest segment; weights 1 inside, ramps outside
-            frames = np.arange(T)
-            dist = np.full((T, len(ss)), np.inf)
-            for s, (a, z) in enumerate(ss):
-                dist[:, s] = np.where(frames < a, a - frames, np.where(frames > z, frames - z, 0))
-            nearest = dist.argmin(1)
-            dn = dist[frames, nearest]
-            weight[:, h] = np.clip(1 - dn / (ramp + 1), 0, 1)
             a_rot = np.stack([rr[k] for k in centres])
             a_pos = np.stack([rp[k] + sh for k, sh in zip(centres, shifts)])
             a_fing = np.stack([ff[k] for k in centres])
@@ -279,8 +274,20 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
                         k0, sh0 = plain[(a, z)]
                         a_rot[s_i], a_pos[s_i], a_fing[s_i] = rr[k0], rp[k0] + sh0, ff[k0]
                         segs[h][s_i] = (a, z, k0)
+                    elif isinstance(got, tuple) and got[0] == "span":  # held as it is, in frames got[1]..got[2] only
+                        a2, z2 = max(a, int(got[1])), min(z, int(got[2]))
+                        segs[h][s_i] = (a2, z2, k) if a2 <= z2 else (a, z, k)
                     elif got is not None and not isinstance(got, str):
                         a_rot[s_i], a_pos[s_i], a_fing[s_i] = got
+            ss = [(a, z) for a, z, _ in segs[h]]
+            # every frame takes the anchor of its nearest segment; weights 1 inside, ramps outside
+            frames = np.arange(T)
+            dist = np.full((T, len(ss)), np.inf)
+            for s_, (a, z) in enumerate(ss):
+                dist[:, s_] = np.where(frames < a, a - frames, np.where(frames > z, frames - z, 0))
+            nearest = dist.argmin(1)
+            dn = dist[frames, nearest]
+            weight[:, h] = np.clip(1 - dn / (ramp + 1), 0, 1)
             rel_rot[:, h] = a_rot[nearest]
             rel_pos[:, h] = a_pos[nearest]
             fingers[:, h] = a_fing[nearest]
