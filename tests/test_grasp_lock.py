@@ -328,3 +328,26 @@ def test_a_hand_through_the_table_a_resting_object_stands_on_is_lifted_out(scene
     t[:, 2] = 0.0  # on the floor: nothing to do
     out, rep = lift_above(body, torch.zeros(10), rm, tr, R.float(), t.float(), sdf, g.surface_points)
     assert rep["lifted_frames"] == [0, 0] and torch.equal(out, rm)
+
+
+def test_a_closer_may_keep_the_hand_and_narrow_the_held_frames(scene):
+    """The plan's ``close`` callback: "keep" leaves the plan as without it; ("span", f, g) holds the
+    same anchor only in frames f..g (the ramps around them); None keeps the plain anchor."""
+    body, rm, tr, R, t, sdf, ids = scene
+    calls = []
+
+    def keep(h, a, z, k, rel_rot, rel_pos, fingers, other):
+        calls.append((h, a, z))
+        return "keep"
+
+    def span(h, a, z, k, rel_rot, rel_pos, fingers, other):
+        return ("span", 12, 16)
+
+    base = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t, sdf, ids, support=0)
+    kept = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t, sdf, ids, support=0, close=keep)
+    assert calls and calls[0][0] == 1
+    assert np.array_equal(kept.weight, base.weight) and np.allclose(kept.rel_pos, base.rel_pos)
+    narrow = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t, sdf, ids, support=0, close=span)
+    w = narrow.weight[:, 1]
+    assert (w[12:17] == 1).all() and w[7] == 0 and (0 < w[8:12]).all() and (w[8:12] < 1).all()  # a 4-frame ramp
+    assert (0 < w[17:21]).all() and (w[17:21] < 1).all() and w[21] == 0
