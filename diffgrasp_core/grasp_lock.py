@@ -274,7 +274,7 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
                         k0, sh0 = plain[(a, z)]
                         a_rot[s_i], a_pos[s_i], a_fing[s_i] = rr[k0], rp[k0] + sh0, ff[k0]
                         segs[h][s_i] = (a, z, k0)
-                    elif isinstance(got, tuple) and got[0] == "span":  # held as it is, in frames got[1]..got[2] only
+                    elif isinstance(got, tuple) and isinstance(got[0], str):  # ("span", f, g): held as it is in f..g
                         a2, z2 = max(a, int(got[1])), min(z, int(got[2]))
                         segs[h][s_i] = (a2, z2, k) if a2 <= z2 else (a, z, k)
                     elif got is not None and not isinstance(got, str):

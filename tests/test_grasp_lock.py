@@ -351,3 +351,10 @@ def test_a_closer_may_keep_the_hand_and_narrow_the_held_frames(scene):
     w = narrow.weight[:, 1]
     assert (w[12:17] == 1).all() and w[7] == 0 and (0 < w[8:12]).all() and (w[8:12] < 1).all()  # a 4-frame ramp
     assert (0 < w[17:21]).all() and (w[17:21] < 1).all() and w[21] == 0
+
+    def moved(h, a, z, k, rel_rot, rel_pos, fingers, other):  # a new hand: 1 cm up, fingers as they were
+        return rel_rot, rel_pos + np.array([0.0, 0.0, 0.01]), fingers
+
+    up = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t, sdf, ids, support=0, close=moved)
+    full = up.weight[:, 1] == 1
+    assert np.allclose(up.rel_pos[full, 1] - base.rel_pos[full, 1], [0, 0, 0.01])
