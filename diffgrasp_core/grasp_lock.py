@@ -107,6 +107,34 @@ def extend_to_support(near: np.ndarray, need: np.ndarray, max_frames: int = 15) 
     return out
 
 
+def overlap_handovers(held: np.ndarray, need: np.ndarray, settle: int, max_frames: int = 15) -> np.ndarray:
+    """held (T, 2) bool -> the same with the releasing hand of each hand-over holding on until the
+    receiving hand has held the moving object for ``settle`` frames (its grip has closed): where one
+    hand's hold ends while the object needs a hand and the other hand's hold began at most
+    ``max_frames`` before (or begins right after), the first is extended to the second's start +
+    ``settle`` (at most ``max_frames`` frames, never past the second's hold)."""
+    out = held.copy()
+    T = len(held)
+    for h in (0, 1):
+        o = 1 - h
+        for a, z in segments(held[:, h], gap=0, min_len=1):
+            if z + 1 >= T or not need[min(z + 1, T - 1)]:
+                continue  # put down or released where nothing needs a hand: no hand-over
+            if not held[z + 1, o] and not held[z, o]:
+                continue
+            start = z
+            while start > 0 and held[start - 1, o]:
+                start -= 1  # where the receiving hand's hold began
+            if z - start > max_frames:
+                continue  # both have held for long: the hand-over is already overlapped
+            end = z + 1
+            while end < T and held[end, o]:
+                end += 1  # the receiving hold's end (exclusive)
+            new_z = min(start + settle, end - 1, z + max_frames)
+            out[z + 1:new_z + 1, h] = True
+    return out
+
+
 @dataclass
 class LockPlan:
     """Per frame and hand: the lock weight (0 = the motion's own hand, 1 = the anchor) and the
@@ -209,7 +237,8 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
             near[:, h] = ds[h][:, :len(hand_sets[h])].min(1).values.numpy() < on_m
         held = near
         if support > 0:  # only a moving object needs a hand (a still one may rest on a higher surface)
-            held = extend_to_support(near, moving_frames(Rt.double().numpy(), tt.double().numpy()), support)
+            mv = moving_frames(Rt.double().numpy(), tt.double().numpy())
+            held = overlap_handovers(extend_to_support(near, mv, support), mv, ramp + 2, support)
         rest = body.rest_joints(b)[0]
         holding = (_holding(body, getattr(close, "normal_fn", None) or grid_normals(sdf), locals_, ds, hand_sets, Rt,
                             getattr(close, "geom", None)) if close is not None else None)

@@ -358,3 +358,16 @@ def test_a_closer_may_keep_the_hand_and_narrow_the_held_frames(scene):
     up = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t, sdf, ids, support=0, close=moved)
     full = up.weight[:, 1] == 1
     assert np.allclose(up.rel_pos[full, 1] - base.rel_pos[full, 1], [0, 0, 0.01])
+
+
+def test_the_releasing_hand_holds_on_until_the_receiving_hand_has_closed():
+    T = 40
+    held = np.zeros((T, 2), bool)
+    held[0:20, 0] = True  # the left hand lets go at 19 ...
+    held[18:40, 1] = True  # ... two frames after the right hand took it
+    need = np.ones(T, bool)
+    out = grasp_lock.overlap_handovers(held, need, settle=6)
+    assert out[0:25, 0].all() and not out[25:, 0].any()  # until the right has held 6 frames (18 + 6)
+    assert np.array_equal(out[:, 1], held[:, 1])
+    need[20:] = False  # released where nothing needs a hand (put down): unchanged
+    assert np.array_equal(grasp_lock.overlap_handovers(held, need, settle=6), held)
