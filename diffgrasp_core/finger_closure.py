@@ -1,19 +1,18 @@
 """Fingers closed on the object at inference, with opposition.
 
 The network's fingers near an object are an average of the grasps it saw: often splayed on one
-side of it, or curled past it. For every interval a hand holds (the grasp lock's segments), this
-stage takes the network's wrist pose in the object's frame at the segment's anchor frame, opens
-the hand, backs it out of the object, and closes the fingers onto the object's SDF with the data
-generator's closure (``data.hand.close_fingers``). The result must *hold* by the hold measure
+side of it, or resting flat on it. For every interval a hand holds (the grasp lock's segments),
+this stage checks the network's hand at the segment's anchor frame with the hold measure
 (``metrics.hold_frames``: two palmar parts pressing from opposing sides, or a palm under the
-object; with the other hand when it holds too). Where the network's wrist admits no holding
-closure, nearby wrist poses are tried (rolled about the hand's long axis, tilted, the palm
-brought onto the surface along its normal) and the one nearest the network's that holds is kept;
-the lock then carries that wrist and those fingers (the arm follows by its IK).
+object; with the other hand when it holds all along). A hand that holds is kept. One that does
+not is opened, backed out of the object and closed on its SDF with the data generator's closure
+(``data.hand.close_fingers``) from the network's wrist; then pinches across the object near the
+hand are searched (the thumb's and index's pads fitted onto two opposing surface points); then
+the generator's own grasps of the object. The first that holds, nearest the network's wrist, is
+kept; the lock carries that wrist and those fingers (the arm follows by its IK).
 
 While the object rests on a surface (a table) in a segment, the surface is an obstacle: fingers
-stop on it instead of passing through, and wrist poses that put the hand through it are not
-chosen.
+stop on it instead of passing through, and hands that go through it are not chosen.
 """
 from __future__ import annotations
 
@@ -82,27 +81,25 @@ class HandCloser:
         hand = self.hands[h]
         theta = close_fingers(hand, self.sdf, R, t, active_fingers=FINGERS, start=PRE_SHAPE.copy(), obstacle=obstacle)
         pts = _to_obj(hand.local(torch.as_tensor(theta, dtype=torch.float32)[None]), R, t)[0].numpy()
+        held, parts = self._holds(h, pts, other)
+        return theta, held, parts, self._sinks(pts, obstacle)
+
+    def _sinks(self, pts: np.ndarray, obstacle=None) -> float:
+        """m: how deep the points (N, 3) go into the object, or below the resting surface by more
+        than SURFACE_ALLOW (0 when neither)."""
         with torch.no_grad():
             d = self.sdf.query(torch.as_tensor(pts, dtype=torch.float32)).numpy()
         pen = float(max(0.0, -d.min()))
         if obstacle is not None:
             pen = max(pen, float(max(0.0, -(obstacle(pts) + SURFACE_ALLOW).min())))
-        held, parts = self._holds(h, pts, other)
-        return theta, held, parts, pen
+        return pen
 
     def holds_as_is(self, h: int, rel_rot: np.ndarray, rel_pos: np.ndarray, fingers: np.ndarray, obstacle=None,
                     other: np.ndarray | None = None) -> bool:
         """Does hand h already hold with these fingers (15, 3, 3) at this wrist pose, sinking no
         deeper than 3 mm into the object or the resting surface?"""
-        from .rotations import matrix_to_axis_angle
-
-        aa = matrix_to_axis_angle(torch.as_tensor(np.asarray(fingers), dtype=torch.float64)).float()
-        pts = _to_obj(self.hands[h].local_aa(aa[None]), np.asarray(rel_rot), np.asarray(rel_pos))[0].numpy()
-        with torch.no_grad():
-            d = self.sdf.query(torch.as_tensor(pts, dtype=torch.float32)).numpy()
-        if d.min() < -0.003 or (obstacle is not None and (obstacle(pts) + SURFACE_ALLOW).min() < 0):
-            return False
-        return self._holds(h, pts, other)[0]
+        pts = self._points(h, np.asarray(rel_rot), np.asarray(rel_pos), fingers)
+        return self._sinks(pts, obstacle) <= 0.003 and self._holds(h, pts, other)[0]
 
     def lift_clear(self, h: int, rel_rot, rel_pos, fingers, obstacle, max_lift: float = 0.05) -> np.ndarray | None:
         """The object-frame shift (3,) that lifts the hand (these fingers) clear of the resting
@@ -115,17 +112,14 @@ class HandCloser:
         return obstacle.up * (0.002 - low)
 
     def close(self, h: int, rel_rot: np.ndarray, rel_pos: np.ndarray, obstacle=None, other: np.ndarray | None = None,
-              search: bool = True, max_tries: int = 9) -> Closure:
+              search: bool = True) -> Closure:
         """Close hand h at the wrist pose (rel_rot (3, 3), rel_pos (3,), object frame); ``obstacle``
         object-frame points (N, 3) -> clearance (N,) (a resting surface), ``other`` the other
-        hand's object-frame vertices where it holds too; at most ``max_tries`` wrist poses.
-        See the module doc."""
+        hand's object-frame vertices where it holds too. See the module doc."""
         hand = self.hands[h]
         R0 = np.asarray(rel_rot, np.float64)
         pre = _to_obj(hand.local(torch.as_tensor(PRE_SHAPE, dtype=torch.float32)[None]), R0, rel_pos)[0]
         t0 = np.asarray(rel_pos, np.float64) + depenetrate(pre, self.sdf, allow=0.001, max_shift=0.05)
-        best = None
-        tried = 0
         theta, held, parts, pen = self._close_at(h, R0, t0, obstacle, other)
         ok = held and pen <= 0.003
         best = ((not ok, -parts, pen), R0, t0, self.finger_rotmats(h, theta), ok)
@@ -237,9 +231,7 @@ class HandCloser:
             fingers = self.finger_rotmats(h, theta)
             p = self._points(h, R, t, fingers)
             closed += 1
-            with torch.no_grad():
-                pen = float(-self.sdf.query(torch.as_tensor(p, dtype=torch.float32)).min())
-            if pen <= 0.003 and self._holds(h, p, other)[0]:
+            if self._sinks(p) <= 0.003 and self._holds(h, p, other)[0]:
                 yield R, t, fingers
                 return
             if closed >= max_close:
@@ -344,29 +336,22 @@ def _rot_angle(R: np.ndarray) -> float:
     return float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
 
 
-def surface_obstacle(obj_rot: np.ndarray, obj_transl: np.ndarray, geom_vertices: np.ndarray, frames: np.ndarray,
-                     moving: np.ndarray):
-    """The resting surface under the object in the given frames, as an obstacle for the
-    closure: object-frame points (N, 3) -> height above the plane (N,), or None when the object
-    does not rest in any of those frames. The plane is horizontal at the object's lowest vertex
-    while it rests (before it is lifted or after it is put down); a hand may pass below it only
-    beyond 10 cm of the object's footprint (a table's edge is not known: the footprint is
-    the one place sure to be table)."""
-    still = [int(f) for f in frames if not moving[int(f)]]
-    if not still:
+def surface_obstacle(obj_rot: np.ndarray, obj_transl: np.ndarray, planes: tuple, frames: np.ndarray):
+    """The resting surface under the object in the given frames, as an obstacle for the closure:
+    object-frame points (N, 3) -> height above the plane (N,) where it is known to be there (near
+    the object's footprint), or None when the object rests on a surface in none of those frames.
+    ``planes``: ``resting_surface.resting_planes`` of the motion (heights (T,), extents (T, 2, 2))."""
+    z0, box = planes
+    resting = [int(f) for f in frames if np.isfinite(z0[int(f)])]
+    if not resting:
         return None
-    f = still[0]
-    R, t = obj_rot[f], obj_transl[f]
-    world = geom_vertices @ R.T + t
-    z0 = float(world[:, 2].min())
-    if z0 < 0.005:  # on the floor: the feet term and the floor already keep the body above it
-        return None
-    lo, hi = world[:, :2].min(0) - 0.10, world[:, :2].max(0) + 0.10
+    f = resting[0]
+    R, t, z, (lo, hi) = obj_rot[f], obj_transl[f], float(z0[f]), box[f]
 
     def clearance(pts: np.ndarray) -> np.ndarray:
         w = np.asarray(pts, np.float64) @ R.T + t
         inside = np.all((w[:, :2] >= lo) & (w[:, :2] <= hi), axis=1)
-        return np.where(inside, w[:, 2] - z0, 1.0)
+        return np.where(inside, w[:, 2] - z, 1.0)
 
     clearance.up = R.T @ np.array([0.0, 0.0, 1.0])  # world up in the object's frame, while it rests
     return clearance
@@ -377,16 +362,17 @@ def plan_closer(scene, search: bool = True):
     SDF, body, betas): each segment's anchor hand closed with opposition, the resting surface
     of the segment's still frames an obstacle."""
     from .metrics import moving_frames
+    from .resting_surface import resting_planes
 
     closer = HandCloser(scene.body, scene.betas, scene.sdf, scene.geom)
     R = scene.obj_rot.double().numpy()
     t = scene.obj_transl.double().numpy()
     moving = moving_frames(R, t)
-    verts = np.asarray(scene.geom.vertices, np.float64)
+    planes = resting_planes(R, t, np.asarray(scene.geom.surface_points, np.float64))
     stats = {"segments": 0, "held": 0, "moved": 0, "tried": 0}
 
     def close(h, a, z, k, rel_rot, rel_pos, fingers, other):
-        obstacle = surface_obstacle(R, t, verts, np.arange(a, z + 1), moving)
+        obstacle = surface_obstacle(R, t, planes, np.arange(a, z + 1))
         stats["segments"] += 1
         if closer.holds_as_is(h, rel_rot, rel_pos, fingers, obstacle, other):
             stats["held"] += 1

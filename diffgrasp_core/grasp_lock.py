@@ -653,16 +653,13 @@ def unsink(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: 
     bdt = body.v_template.dtype
     b = betas.reshape(1, -1).to(bdt)
     Rt, tt = obj_rot.to(bdt), obj_transl.to(bdt)
-    weight = np.zeros((T, 2))
-    rel_rot = np.tile(np.eye(3), (T, 2, 1, 1))
-    rel_pos = np.zeros((T, 2, 3))
-    fingers = np.tile(np.eye(3), (T, 2, 15, 1, 1))
     with torch.no_grad():
         out = body(rotmats.to(bdt), b, transl.to(bdt), vertices=torch.cat([body.vertex_set("left_hand"),
                                                                             body.vertex_set("right_hand")]))
         local = torch.einsum("tji,tkj->tki", Rt, out.vertices - tt[:, None])
         d = sdf.query(local)
     nl = len(body.vertex_set("left_hand"))
+    shifts = {}
     for h, sl in ((0, slice(0, nl)), (1, slice(nl, None))):
         frames = np.flatnonzero((d[:, sl].min(1).values.numpy() < -allow) & (held[:, h] < 1 - 1e-9))
         if len(frames) == 0:
@@ -673,16 +670,34 @@ def unsink(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: 
         # a sunken frame keeps at least its own shift (averaging must not leave it inside)
         smooth[frames] = np.where(np.linalg.norm(smooth[frames], axis=1, keepdims=True)
                                   < np.linalg.norm(shift[frames], axis=1, keepdims=True), shift[frames], smooth[frames])
-        move = (np.linalg.norm(smooth, axis=1) > 1e-6) & (held[:, h] < 1 - 1e-9)
-        weight[move, h] = 1.0
-        rel_rot[:, h], rp = _wrist_in_object(out, h, Rt, tt)
-        rel_pos[:, h] = rp + smooth
+        shifts[h] = smooth
+    rm, moved = shift_hands(body, betas, rotmats, transl, obj_rot, obj_transl, out, shifts, held)
+    return rm, {"unsunk_frames": moved}
+
+
+def shift_hands(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor,
+                obj_rot: torch.Tensor, obj_transl: torch.Tensor, out, shifts: dict, held: np.ndarray
+                ) -> tuple[torch.Tensor, list]:
+    """Move each hand h of ``shifts`` {h: (T, 3) object-frame shifts of its wrist} by the arm IK of
+    the lock, its rotation and fingers as they are (``out``: the body's output for ``rotmats``), in
+    the frames its shift is not zero and the lock does not hold it fully (``held`` (T, 2) weights).
+    Returns rotmats and the frames moved per hand."""
+    T = rotmats.shape[0]
+    bdt = body.v_template.dtype
+    weight = np.zeros((T, 2))
+    rel_rot = np.tile(np.eye(3), (T, 2, 1, 1))
+    rel_pos = np.zeros((T, 2, 3))
+    fingers = np.tile(np.eye(3), (T, 2, 15, 1, 1))
+    for h, shift in shifts.items():
+        weight[(np.linalg.norm(shift, axis=1) > 1e-6) & (held[:, h] < 1 - 1e-9), h] = 1.0
+        rel_rot[:, h], rp = _wrist_in_object(out, h, obj_rot.to(bdt), obj_transl.to(bdt))
+        rel_pos[:, h] = rp + shift
         fingers[:, h] = rotmats[:, FINGERS[h]].double().numpy()
     if not weight.any():
-        return rotmats.clone(), {"unsunk_frames": [0, 0]}
+        return rotmats.clone(), [0, 0]
     lp = LockPlan(weight, rel_rot, rel_pos, fingers, {})
     rm, _ = _apply(body, betas, rotmats, transl, obj_rot, obj_transl, weight, lp)
-    return rm.to(rotmats.dtype), {"unsunk_frames": [int(weight[:, h].sum()) for h in (0, 1)]}
+    return rm.to(rotmats.dtype), [int(weight[:, h].sum()) for h in (0, 1)]
 
 
 def lock(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,

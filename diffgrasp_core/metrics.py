@@ -350,33 +350,27 @@ def hold_metrics(m: MotionGeometry) -> dict[str, float]:
     hf = hold_frames(m.hand_sdf(), locals_, m.hand_parts, m.obj_rot, exact_normals(m.obj))
     need = need_hand_frames(m.obj_rot, m.obj_transl)
     out = hold_summary(hf, need)
-    out["hands_through_surface_mm"] = resting_surface_depth(m, need)
+    out["hands_through_surface_mm"] = resting_surface_depth(m)
     if m.poses is not None:
         out.update(wrist_range(m.poses))
     return out
 
 
-def resting_surface_depth(m: MotionGeometry, need: np.ndarray, reach: float = 0.10) -> float:
-    """mm: the deepest a hand vertex goes below the surface the object rests on, over the frames it
-    rests (still, not needing a hand) above the floor: the plane at its lowest point, for hand
-    vertices within ``reach`` of the object and of its footprint (the table's extent is not
-    known; near the object it surely is table)."""
-    rest = ~need & ~moving_frames(m.obj_rot, m.obj_transl)
-    deepest = 0.0
-    pts = m.obj.surface_points
+def resting_surface_depth(m: MotionGeometry) -> float:
+    """mm: the deepest a hand vertex near the object goes below the surface it rests on
+    (``resting_surface.resting_planes``: the plane at its lowest point while it rests above the
+    floor, known near its footprint; a hand hanging far below a table's edge is not through its top)."""
+    from .resting_surface import REACH, resting_planes
+
+    z0, box = resting_planes(m.obj_rot, m.obj_transl, m.obj.surface_points)
     hands = np.concatenate(m.hand_ids)
     sd = np.concatenate(m.hand_sdf(), 1)  # (T, n) in the order of ``hands``
-    for t in np.flatnonzero(rest):
-        w = pts @ m.obj_rot[t].T + m.obj_transl[t]
-        z0 = float(w[:, 2].min())
-        if z0 < 0.005:
-            continue  # on the floor (the floor metric covers it)
-        lo, hi = w[:, :2].min(0) - reach, w[:, :2].max(0) + reach
+    deepest = 0.0
+    for t in np.flatnonzero(np.isfinite(z0)):
         v = m.vertices[t, hands]
-        # near the object (a hand hanging far below a table's edge is not through its top)
-        inside = np.all((v[:, :2] >= lo) & (v[:, :2] <= hi), axis=1) & (sd[t] < reach)
+        inside = np.all((v[:, :2] >= box[t, 0]) & (v[:, :2] <= box[t, 1]), axis=1) & (sd[t] < REACH)
         if inside.any():
-            deepest = max(deepest, float(z0 - v[inside, 2].min()))
+            deepest = max(deepest, float(z0[t] - v[inside, 2].min()))
     return max(deepest, 0.0) * 1000
 
 

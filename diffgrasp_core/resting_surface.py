@@ -42,7 +42,7 @@ def lift_above(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.T
     object is below its surface by more than ALLOW: that hand is moved straight up until clear
     (the lift averaged over +-2 frames, at least its own per frame), its rotation and fingers
     unchanged. Returns rotmats and the frames moved per hand."""
-    from .grasp_lock import FINGERS, LockPlan, _apply, _wrist_in_object
+    from .grasp_lock import shift_hands
 
     R = obj_rot.double().numpy()
     tt = obj_transl.double().numpy()
@@ -61,10 +61,8 @@ def lift_above(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.T
         d = sdf.query(local.float()).numpy()
     V = out.vertices.double().numpy()
     nl = len(sets[0])
-    weight = np.zeros((T, 2))
-    rel_rot = np.tile(np.eye(3), (T, 2, 1, 1))
-    rel_pos = np.zeros((T, 2, 3))
-    fingers = np.tile(np.eye(3), (T, 2, 15, 1, 1))
+    up = np.einsum("tji,j->ti", R, np.array([0.0, 0.0, 1.0]))  # world up in the object's frame
+    shifts = {}
     for h, sl in ((0, slice(0, nl)), (1, slice(nl, None))):
         lift = np.zeros(T)
         for t in frames:
@@ -76,18 +74,7 @@ def lift_above(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.T
                 depth = z0[t] - float(v[near, 2].min())
                 if depth > ALLOW:
                     lift[t] = depth + ALLOW
-        if not lift.any():
-            continue
-        smooth = np.maximum(uniform_filter1d(lift, 5, mode="constant"), lift)
-        move = (smooth > 1e-6) & (held[:, h] < 1 - 1e-9)
-        weight[move, h] = 1.0
-        rr, rp = _wrist_in_object(out, h, obj_rot.to(bdt), obj_transl.to(bdt))
-        rel_rot[:, h] = rr
-        up = np.einsum("tji,j->ti", R, np.array([0.0, 0.0, 1.0]))  # world up in the object's frame
-        rel_pos[:, h] = rp + up * smooth[:, None]
-        fingers[:, h] = rotmats[:, FINGERS[h]].double().numpy()
-    if not weight.any():
-        return rotmats.clone(), {"lifted_frames": [0, 0]}
-    lp = LockPlan(weight, rel_rot, rel_pos, fingers, {})
-    rm, _ = _apply(body, betas, rotmats, transl, obj_rot, obj_transl, weight, lp)
-    return rm.to(rotmats.dtype), {"lifted_frames": [int(weight[:, h].sum()) for h in (0, 1)]}
+        if lift.any():
+            shifts[h] = up * np.maximum(uniform_filter1d(lift, 5, mode="constant"), lift)[:, None]
+    rm, moved = shift_hands(body, betas, rotmats, transl, obj_rot, obj_transl, out, shifts, held)
+    return rm, {"lifted_frames": moved}

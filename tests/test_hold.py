@@ -251,9 +251,7 @@ def test_hands_through_a_resting_surface_are_measured():
     V[:, 2:] = [2.0, 0.0, 0.70]  # far from it (no table known there)
     V[:, 3] = [0.0, 0.0, 0.40]  # under the box's footprint but 35 cm below it (a hand hanging by a leg)
     mg = MotionGeometry(np.zeros((T, 55, 3)), V, (np.array([0, 2]), np.array([1, 3])), g, R, t)
-    need = need_hand_frames(R, t)
-    assert resting_surface_depth(mg, need) == pytest.approx(20.0, abs=0.5)
+    assert resting_surface_depth(mg) == pytest.approx(20.0, abs=0.5)
     V[:, :2, 2] = 0.76
-    mg._hand_sdf = None
-    del mg._hand_sdf
-    assert resting_surface_depth(mg, need) == 0.0
+    del mg._hand_sdf  # the hands moved: distances again
+    assert resting_surface_depth(mg) == 0.0
