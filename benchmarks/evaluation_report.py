@@ -17,10 +17,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from diffgrasp_core.evaluation import (PAPER_KEYS, PLAUS_KEYS, evaluate, ground_truth_plausibility,  # noqa: E402
                                        retrieval_baseline, teacher_baseline)
+from diffgrasp_core.naturalness import NATURAL_KEYS  # noqa: E402
 
 PAPER_HEAD = ("Hands JPE (cm)", "MPJPE (cm)", "MPVPE (cm)", "FS", "Coll. %", "Depth (cm)", "Contact F1", "C. dist (cm)")
 PLAUS_HEAD = ("pen. mean (mm)", "pen. p95 (mm)", "support", "sliding (mm/s)", "foot skate", "floor (mm)",
               "body-obj (mm)", "jerk (m/s^3)")
+NATURAL_HEAD = ("reach start (cm)", "reach peak", "gaze (deg)", "lean back (deg)", "joints out %", "joint excess (deg)",
+                "pops", "ang. acc. p99", "elbow (deg)", "mouth (cm)", "steps", "planted skate (mm/s)")
 
 
 def methods(model, paper_clips, ablations=(), baselines=None):
@@ -104,7 +107,9 @@ def main():
         rows = {k: v for k, v in res[split].items() if "contact_f1" in v}
         md += [f"### {title}: the paper's metrics (Table 1 layout)", "", table(rows, PAPER_KEYS, PAPER_HEAD), "",
                f"### {title}: plausibility and time", "",
-               table(res[split], PLAUS_KEYS + ("seconds_per_10s",), PLAUS_HEAD + ("s per 10 s",)), ""]
+               table(res[split], PLAUS_KEYS + ("seconds_per_10s",), PLAUS_HEAD + ("s per 10 s",)), "",
+               f"### {title}: naturalness", "",
+               table({k: v for k, v in res[split].items() if NATURAL_KEYS[0] in v}, NATURAL_KEYS, NATURAL_HEAD), ""]
     if "simplified" in res:
         md += ["### Simplified input (unseen objects)", "", table(res["simplified"], PAPER_KEYS, PAPER_HEAD), ""]
     Path(a.md).write_text("\n".join(md))

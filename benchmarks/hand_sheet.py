@@ -131,12 +131,6 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--res", type=int, default=240)
     args = ap.parse_args(argv)
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from PIL import Image
-
     rows = []
     with tempfile.TemporaryDirectory() as td:
         for k, spec in enumerate(args.motions):
@@ -144,22 +138,33 @@ def main(argv=None) -> int:
             npz, mesh = parts[0], parts[1]
             tag = parts[2] if len(parts) > 2 else Path(npz).stem
             rows.append(render_motion(npz, mesh, args.frames, args.res, Path(td), tag))
-        cols = max(len(r) for r in rows)
-        fig, axes = plt.subplots(len(rows), cols, figsize=(cols * 1.6, len(rows) * 1.75), squeeze=False)
-        for r, row in enumerate(rows):
-            for cidx in range(cols):
-                ax = axes[r][cidx]
-                ax.axis("off")
-                if cidx < len(row):
-                    p, label = row[cidx]
-                    ax.imshow(Image.open(p))
-                    if label:
-                        ax.set_title(label, fontsize=5, loc="left")
-        fig.tight_layout(pad=0.2)
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(args.out, dpi=150)
-    print(f"wrote {args.out}")
+        write_sheet(rows, args.out, height=1.75)
     return 0
+
+
+def write_sheet(rows: list[list[tuple[Path, str]]], out: str, height: float = 1.7) -> None:
+    """Rows of (image, title) as one figure (matplotlib), written to ``out``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from PIL import Image
+
+    cols = max(len(r) for r in rows)
+    fig, axes = plt.subplots(len(rows), cols, figsize=(cols * 1.6, len(rows) * height), squeeze=False)
+    for r, row in enumerate(rows):
+        for c in range(cols):
+            ax = axes[r][c]
+            ax.axis("off")
+            if c < len(row):
+                p, label = row[c]
+                ax.imshow(Image.open(p))
+                if label:
+                    ax.set_title(label, fontsize=5, loc="left")
+    fig.tight_layout(pad=0.2)
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=150)
+    print(f"wrote {out}")
 
 
 if __name__ == "__main__":

@@ -505,6 +505,12 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
         plans = grasp_lock.lock_result(scene, res, cancel, settle_gap=cfg.lock_settle, support=cfg.lock_support,
                                            lean=cfg.lock_lean, close_fingers=cfg.lock_close)
         timings["lock"] = time.perf_counter() - t1
+    if cfg.look and baseline is None:
+        from .gaze import look_pass
+
+        t1 = time.perf_counter()
+        look_pass(scene, res, cancel)
+        timings["look"] = time.perf_counter() - t1
     report(0.9, "ranking")
     t1 = time.perf_counter()
     scores = quick_scores(scene, res)
@@ -667,12 +673,16 @@ def motion_geometry(body: BodyModel, poses: np.ndarray, trans: np.ndarray, betas
 
 def motion_metrics(body: BodyModel, m: GraspMotion, geom: ObjectGeometry, sdf: SDFGrid | None = None,
                    every: int = 1) -> dict:
-    """Plausibility metrics of a motion (every ``every``-th frame), exact SDF near the object."""
+    """Plausibility and naturalness metrics of a motion (every ``every``-th frame), exact SDF near
+    the object."""
     from .metrics import plausibility_metrics
+    from .naturalness import naturalness_metrics
 
     sl = slice(None, None, every)
     P = m.object_poses[sl]
     mg = motion_geometry(body, m.poses[sl].reshape(-1, 55, 3), m.trans[sl], m.betas, geom, P[:, :3, :3], P[:, :3, 3],
                          sdf, fps=m.fps / every)
     rest = np.setdiff1d(np.arange(body.num_vertices), np.concatenate(mg.hand_ids))
-    return plausibility_metrics(mg, body_ids_no_hands=rest[::8])
+    out = plausibility_metrics(mg, body_ids_no_hands=rest[::8])
+    out.update(naturalness_metrics(mg))
+    return out

@@ -182,7 +182,8 @@ def _request_from_args(args):
         guidance=not getattr(args, "no_guidance", False), samples=getattr(args, "samples", 1),
         seed=getattr(args, "seed", 0), method=getattr(args, "method", "diffgrasp"), hand=getattr(args, "hand", "auto"),
         options={**({"lock": False} if getattr(args, "no_lock", False) else {}),
-                 **({"lock_close": False} if getattr(args, "no_close", False) else {})})
+                 **({"lock_close": False} if getattr(args, "no_close", False) else {}),
+                 **({"look": False} if getattr(args, "no_look", False) else {})})
 
 
 def _check_writable(out: Path) -> None:
@@ -346,6 +347,9 @@ def build_parser() -> argparse.ArgumentParser:
     ge.add_argument("--no-close", action="store_true",
                     help="keep the network's fingers on a held object (by default a hand that does not hold it, "
                          "by opposing contacts or a palm under it, is closed on it first)")
+    ge.add_argument("--no-look", action="store_true",
+                    help="leave the head as sampled (by default the neck and head turn toward the object while a "
+                         "hand reaches for it or handles it)")
     ge.add_argument("--samples", type=int, default=1, help="candidates, ranked by plausibility (best -> OUT.npz)")
     ge.add_argument("--hand", type=str.lower, choices=["auto", "left", "right"], default="auto",
                     help="the hand to grasp with: the body stands with the object on that side and candidates "

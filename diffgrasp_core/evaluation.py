@@ -21,6 +21,7 @@ from .api import (GraspMotion, GraspRequest, cached_sdf, generate, get_body, get
 from .data.clips import Clip, read_dataset, resample_clip
 from .geometry import load_object
 from .metrics import MotionGeometry, paper_metrics, plausibility_metrics
+from .naturalness import naturalness_metrics
 from .rotations import axis_angle_to_matrix
 
 PAPER_KEYS = ("hands_jpe", "mpjpe", "mpvpe", "foot_sliding", "collision_pct", "collision_depth", "contact_f1",
@@ -62,14 +63,22 @@ def score_clip(body, clip: Clip, geom, grid, poses, transl, betas, seconds: floa
     row = paper_metrics(pred, true)
     rest = np.setdiff1d(np.arange(body.num_vertices), np.concatenate(pred.hand_ids))[::8]
     row.update(plausibility_metrics(pred, body_ids_no_hands=rest))
+    row.update(naturalness_metrics(pred))
     row["seconds"] = seconds
     row["seconds_per_10s"] = seconds / (clip.frames / 15.0) * 10
     return row
 
 
+def _mean(v) -> float:
+    """The mean of the finite values (a metric is NaN where it does not apply, e.g. the mouth
+    distance of a clip that never brings the object to the head); NaN if none."""
+    v = np.asarray(v, float)
+    return float(v[np.isfinite(v)].mean()) if np.isfinite(v).any() else float("nan")
+
+
 def mean_rows(rows: list[dict]) -> dict:
     """Clip means, except the collision depth: pooled over every clip's colliding pairs."""
-    out = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]} if rows else {}
+    out = {k: _mean([r[k] for r in rows]) for k in rows[0]} if rows else {}
     if rows and "collision_count" in rows[0]:
         n = sum(r["collision_count"] for r in rows)
         out["collision_count"] = float(n)
@@ -135,8 +144,10 @@ def ground_truth_plausibility(data: str | Path, split: str, n_clips: int | None 
         g = load_object(idx.object_path(c.object_id), name=c.object_id)
         m = geometry_of(body, c.poses, c.transl, c.betas, g, c.obj_rot, c.obj_transl, cached_sdf(g))
         rest = np.setdiff1d(np.arange(body.num_vertices), np.concatenate(m.hand_ids))[::8]
-        rows.append(plausibility_metrics(m, body_ids_no_hands=rest))
-    return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+        row = plausibility_metrics(m, body_ids_no_hands=rest)
+        row.update(naturalness_metrics(m))
+        rows.append(row)
+    return {k: _mean([r[k] for r in rows]) for k in rows[0]}
 
 
 def _canonical(clip: Clip, body):

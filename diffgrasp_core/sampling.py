@@ -56,6 +56,7 @@ class SamplerConfig:
     lock_support: int = 15  # frames (15 Hz) a hold may be extended where the object moves with no hand on it (0: not)
     lock_lean: bool = True  # where a held wrist is beyond the arm's reach, the torso leans towards it (grasp_lock.lean)
     lock_close: bool = True  # each held hand is closed on the object with opposition first (finger_closure.py)
+    look: bool = True  # the neck and head turn toward the object while it is reached for and handled (gaze.py)
     guide: GuidanceConfig = GuidanceConfig()
 
     def replace(self, **kw) -> "SamplerConfig":

@@ -34,12 +34,30 @@ def test_grasps_touch_without_penetrating(body, oid, kind):
     sdf = g.sdf_grid(64)
     for side, approach in (("right", np.array([0.0, 1.0, 0.0])), ("left", np.array([0.3, 1.0, 0.0]))):
         hand = HandGeometry(body, np.zeros(10), side)
-        gr = synthesize_grasp(hand, sdf, np.ptp(m.vertices, 0), kind, approach, np.random.default_rng(0))
+        gr = synthesize_grasp(hand, sdf, np.ptp(m.vertices, 0), kind, approach, np.random.default_rng(0), tries=10,
+                              prefer_hold=True)  # as the generator asks
         assert gr is not None, (oid, side)
         # the exact SDF agrees with the grid: nothing deeper than 2 mm, many vertices on the surface
         loc = hand.local_aa(torch.as_tensor(gr.fingers, dtype=torch.float32)[None])[0].numpy()
         exact = g.exact_sdf(loc @ gr.R_ow.T + gr.t_ow)
         assert exact.min() > -0.0025 and (exact < 0.003).sum() > 20 and gr.contacts >= 3
+
+
+def test_generator_grasps_prefer_holding(body):
+    """A can: with prefer_hold the power grasp's thumb and fingers oppose (the hold measure)."""
+    from diffgrasp_core.data.hand import _to_obj, holds_alone
+
+    m = catalogue_mesh("can_tall")
+    g = object_from_arrays(m.vertices, m.faces, "can_tall")
+    sdf = g.sdf_grid(64)
+    hand = HandGeometry(body, np.zeros(10), "right")
+    held = 0
+    for k in range(3):
+        gr = synthesize_grasp(hand, sdf, np.ptp(m.vertices, 0), "power", np.array([0.0, 1.0, 0.0]),
+                              np.random.default_rng(k), tries=10, prefer_hold=True)
+        pts = _to_obj(hand.local_aa(torch.as_tensor(gr.fingers, dtype=torch.float32)[None]), gr.R_ow, gr.t_ow)[0].numpy()
+        held += holds_alone(hand, sdf, pts, sdf.query(torch.as_tensor(pts)).numpy())
+    assert held >= 2
 
 
 def test_synth_command_resumable_deterministic_and_loadable(tmp_path):

@@ -7,6 +7,13 @@ At rest the forearm and hand lie along x (the left hand's fingers toward +x, the
   forearm twist: rotation about the forearm's axis, the elbow's and the wrist's together
   (pronation/supination is shared between the two joints in SMPL-X poses).
 Generous bounds (degrees), from the ranges animators and clinicians use.
+
+Every other body joint (``BODY_LIMITS_DEG``) is read as intrinsic Euler angles of its local
+rotation (x-y-z; the elbow y-x-z, the shoulder z-y-x: the largest motion first). SMPL-X's local axes at rest: x points to the body's left, y up, z forward. So
+for the spine, neck, head, hips, knees and ankles x is flexion (forward bend, the thigh back,
+the shin back, the toes down: +), y twist and z side bend; for the arms (along +-x at rest) y
+swings the arm forward or back, z raises or lowers it and x twists it about itself; the elbow
+bends about y (left -, right +).
 """
 from __future__ import annotations
 
@@ -17,6 +24,63 @@ from . import smplx_format as fmt
 WRIST_LIMITS_DEG = {"flexion": (-70.0, 80.0), "deviation": (-30.0, 20.0), "twist": (-80.0, 80.0)}
 ELBOW = {"left": fmt.JOINT_INDEX["left_elbow"], "right": fmt.JOINT_INDEX["right_elbow"]}
 WRIST = {"left": fmt.LEFT_WRIST, "right": fmt.RIGHT_WRIST}
+
+
+_BOTH = {
+    "spine1": ((-30, 50), (-30, 30), (-30, 30)),
+    "spine2": ((-25, 40), (-25, 25), (-25, 25)),
+    "spine3": ((-25, 40), (-25, 25), (-25, 25)),
+    "neck": ((-40, 50), (-60, 60), (-35, 35)),
+    "head": ((-40, 40), (-50, 50), (-30, 30)),
+}
+_LEFT = {  # the right side mirrors y and z
+    "hip": ((-125, 35), (-45, 45), (-35, 50)),
+    "knee": ((-5, 150), (-30, 30), (-15, 15)),
+    "ankle": ((-30, 55), (-35, 35), (-30, 30)),
+    "foot": ((-45, 45), (-20, 20), (-20, 20)),
+    "collar": ((-25, 25), (-35, 35), (-25, 35)),
+    "shoulder": ((-100, 100), (-90, 45), (-100, 100)),
+    "elbow": ((-100, 100), (-150, 10), (-20, 20)),
+}
+
+
+# Euler order per joint kind: its largest motion first, so that the middle angle (the one
+# bounded by +-90 degrees) is a small one: the elbow bends about y, the arm hangs about z
+_ORDER = {"elbow": "YXZ", "shoulder": "ZYX"}
+
+
+def _mirror(lim):
+    (x, (ylo, yhi), (zlo, zhi)) = lim
+    return (x, (-yhi, -ylo), (-zhi, -zlo))
+
+
+BODY_LIMITS_DEG: dict[str, tuple] = dict(_BOTH)
+for _k, _v in _LEFT.items():
+    BODY_LIMITS_DEG[f"left_{_k}"] = _v
+    BODY_LIMITS_DEG[f"right_{_k}"] = _mirror(_v)
+
+
+def body_excess(poses: np.ndarray) -> np.ndarray:
+    """poses (T, >=22, 3) local axis-angle -> (T, len(BODY_LIMITS_DEG) + 2) degrees beyond the
+    range of each body joint of ``BODY_LIMITS_DEG`` (in its order) and of the two wrists (0 within)."""
+    from scipy.spatial.transform import Rotation
+
+    poses = np.asarray(poses, np.float64)
+    T = len(poses)
+    names = list(BODY_LIMITS_DEG)
+    ids = [fmt.JOINT_INDEX[n] for n in names]
+    e = np.zeros((T, len(ids), 3))
+    for order in set(_ORDER.get(n.split("_", 1)[-1], "XYZ") for n in names):
+        cols = [k for k, n in enumerate(names) if _ORDER.get(n.split("_", 1)[-1], "XYZ") == order]
+        ang = np.degrees(Rotation.from_rotvec(poses[:, [ids[k] for k in cols]].reshape(-1, 3)).as_euler(order))
+        ang = ang.reshape(T, len(cols), 3)
+        for slot, axis in enumerate(order):  # back to x, y, z
+            e[:, cols, "XYZ".index(axis)] = ang[:, :, slot]
+    lim = np.array([BODY_LIMITS_DEG[n] for n in names], float)  # (J, 3, 2)
+    over = np.maximum(e - lim[None, :, :, 1], lim[None, :, :, 0] - e).max(-1)
+    R = Rotation.from_rotvec(poses[:, :22].reshape(-1, 3)).as_matrix().reshape(T, 22, 3, 3)
+    wr = np.stack([wrist_excess(R, s) for s in ("left", "right")], 1)
+    return np.concatenate([np.maximum(over, 0.0), wr], 1)
 
 
 def _twist(R: np.ndarray, axis: np.ndarray) -> np.ndarray:

@@ -224,11 +224,28 @@ def frame_from(f: np.ndarray, n: np.ndarray, side: str) -> np.ndarray:
     return np.stack([f, n, t], 1) @ rest_frame(side).T
 
 
+def holds_alone(hand: HandGeometry, sdf: SDFGrid, pts: np.ndarray, d: np.ndarray) -> bool:
+    """Does this one hand hold the object by the hold measure (``metrics.hold_frames``: two of its
+    palmar parts press from opposing sides, or its palm carries it from below)? pts (n, 3) its
+    vertices in the object frame (z up), d (n,) their signed distances."""
+    from ..body.hand_parts import hand_parts
+    from ..metrics import grid_normals, hold_frames
+
+    lab = hand_parts(hand.body)[0 if hand.side == "left" else 1]
+    h = 0 if hand.side == "left" else 1
+    sds, locs, parts = [np.zeros((1, 0))] * 2, [np.zeros((1, 0, 3))] * 2, [np.zeros(0, int)] * 2
+    sds[h], locs[h], parts[h] = d[None], pts[None], lab
+    return bool(hold_frames(sds, locs, parts, np.eye(3)[None], grid_normals(sdf))["held"][0])
+
+
 def synthesize_grasp(hand: HandGeometry, sdf: SDFGrid, extent: np.ndarray, kind: str, approach: np.ndarray,
-                     rng: np.random.Generator, tries: int = 6, obstacle=None, height: tuple = (0.4, 0.65)) -> Grasp | None:
+                     rng: np.random.Generator, tries: int = 6, obstacle=None, height: tuple = (0.4, 0.65),
+                     prefer_hold: bool = False) -> Grasp | None:
     """A grasp of ``kind`` ('power', 'top', 'pinch', 'press') for an object standing on z = 0
     with bounding-box ``extent`` (its frame centred in x, y), approached along the horizontal
-    unit vector ``approach`` (from the body toward the object, object frame)."""
+    unit vector ``approach`` (from the body toward the object, object frame). ``prefer_hold``:
+    of the candidates, one that holds by itself (``holds_alone``; not asked of 'press', whose two
+    palms hold together) wins over one that only touches."""
     up = np.array([0, 0, 1.0])
     best = None
     for _ in range(tries):
@@ -242,7 +259,9 @@ def synthesize_grasp(hand: HandGeometry, sdf: SDFGrid, extent: np.ndarray, kind:
             h = np.clip(rng.uniform(*height) * extent[2], min(0.05, extent[2] * 0.5), max(extent[2] - 0.02, 0.01))
             n = R @ rest_frame(hand.side)[:, 1]
             fdir = R @ rest_frame(hand.side)[:, 0]
-            target = np.array([0, 0, h]) - 0.015 * fdir
+            # the palm's centre from 1.5 cm short of the axis to 2 cm past it: past it, the fingers
+            # reach round the far side and the thumb the near one (opposition on a cylinder)
+            target = np.array([0, 0, h]) - rng.uniform(-0.02, 0.015) * fdir
             active = FINGERS
         elif kind in ("top", "pinch"):
             f = a.copy()
@@ -272,15 +291,19 @@ def synthesize_grasp(hand: HandGeometry, sdf: SDFGrid, extent: np.ndarray, kind:
                 if fname in ("ring", "pinky"):
                     relaxed_start[3 * fi:3 * fi + 3] = RELAXED
         theta = close_fingers(hand, sdf, R, t, active_fingers=active, start=relaxed_start, obstacle=obstacle)
-        pen, touching, _ = grasp_quality(hand, sdf, R, t, theta, obstacle)
+        pen, touching, d_hand = grasp_quality(hand, sdf, R, t, theta, obstacle)
         thumb = any(s in touching for s in (13, 14, 15))
         fingers_touching = len({(s - 1) // 3 for s in touching if 1 <= s <= 12})
         ok = pen <= 0.002 and (kind == "press" or (thumb and fingers_touching >= (1 if kind == "pinch" else 2)))
-        score = (ok, len(touching) - pen * 1000)
+        held = False
+        if ok and prefer_hold and kind != "press":
+            pts = _to_obj(hand.local(torch.as_tensor(theta, dtype=torch.float32)[None]), R, t)[0].numpy()
+            held = holds_alone(hand, sdf, pts, d_hand)
+        score = (ok, held, len(touching) - pen * 1000)
         g = Grasp(hand.side, R, t, theta[:, None] * joint_axes(hand.side), kind, pen, len(touching))
         if best is None or score > best[0]:
             best = (score, g)
-        if ok and len(touching) >= 6:
+        if ok and len(touching) >= 6 and (held or not prefer_hold or kind == "press"):
             break
     return best[1] if best and best[0][0] else None
 

@@ -6,11 +6,17 @@ wrist position/rotation targets (per frame weights), planted feet (ankle + foot 
 ankles' orientation), balance (pelvis over the feet), a per-axis prior toward a natural standing
 pose (stiff collars, spine stiff in twist and side bend, loose shoulders/elbows/hips/knees),
 hinge limits (elbows and knees bend one way), the head looking at a target, temporal smoothness.
+With ``natural=True`` (the generator's version 4): the trunk kept from leaning back, the elbow
+of a reaching or holding arm preferring a bend, the look term per frame (``IKTargets.look_w``,
+free within 15 degrees: the eyes do the rest), the lips drawn to a target (``IKTargets.mouth``),
+and the free arms following a per-frame stance (``IKTargets.stance``: hands at the sides, in
+front, on the hips).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from ..body import smplx_format as fmt
@@ -29,6 +35,26 @@ def standing_pose() -> torch.Tensor:
     p[J["left_elbow"]] = torch.tensor([0.0, -0.25, 0.0])
     p[J["right_elbow"]] = torch.tensor([0.0, 0.25, 0.0])
     return p[1:]
+
+
+STANCES = {  # body joints' axis-angles of a relaxed stance, on top of standing_pose()
+    "sides": {},
+    "front": {"left_shoulder": (0.5, -0.55, -1.25), "right_shoulder": (0.5, 0.55, 1.25),
+              "left_elbow": (0.0, -1.2, 0.0), "right_elbow": (0.0, 1.2, 0.0)},
+    "hips": {"left_shoulder": (1.2, 0.0, -1.0), "right_shoulder": (1.2, 0.0, 1.0),
+             "left_elbow": (0.0, -1.7, 0.0), "right_elbow": (0.0, 1.7, 0.0)},
+}
+MOUTH_HEAD = (0.0, -0.023, 0.106)  # the lips from the head joint, head frame (the free body's mean shape)
+
+
+def stance_pose(name: str = "sides", jitter: np.ndarray | None = None) -> torch.Tensor:
+    """(21, 3) a stance of ``STANCES`` (``jitter`` (21, 3) radians added)."""
+    p = standing_pose()
+    for k, v in STANCES[name].items():
+        p[J[k] - 1] = torch.tensor(v)
+    if jitter is not None:
+        p = p + torch.as_tensor(jitter, dtype=torch.float32)
+    return p
 
 
 def _prior_weights() -> torch.Tensor:
@@ -59,6 +85,10 @@ class IKTargets:
     wrist_w: torch.Tensor  # (T, 2) weight of the target (0 = free hand: relaxed prior)
     look: torch.Tensor  # (T, 3) point the head looks at
     hands: torch.Tensor  # (T, 30, 3) finger axis-angles (left 15, right 15)
+    look_w: torch.Tensor | None = None  # (T,) weight of the look term (natural IK; default 0.2 everywhere)
+    mouth: torch.Tensor | None = None  # (T, 3) where the lips should be (natural IK)
+    mouth_w: torch.Tensor | None = None  # (T,) its weight (0 = no target)
+    stance: torch.Tensor | None = None  # (T, 21, 3) the free arms' prior pose (natural IK)
 
 
 @dataclass
@@ -69,16 +99,17 @@ class IKResult:
     wrist_rot_err: torch.Tensor  # (T, 2) rad
 
 
-def initial_stance(body: BodyModel, betas: torch.Tensor):
+def initial_stance(body: BodyModel, betas: torch.Tensor, pose: torch.Tensor | None = None):
     """Standing pose at the origin facing -y, feet on the floor, for betas (B, 10):
-    (transl (B, 3), joints (B, 55, 3), wrist transforms (B, 2, 4, 4))."""
+    (transl (B, 3), joints (B, 55, 3), wrist transforms (B, 2, 4, 4)); ``pose`` (21, 3) another
+    stance's body joints (``stance_pose``)."""
     from ..rotations import axis_angle_to_matrix as a2m
 
     uniq, inv = torch.unique(betas, dim=0, return_inverse=True)  # (a clip's frames share betas)
     B = uniq.shape[0]
     rm = torch.eye(3).repeat(B, 55, 1, 1)
     rm[:, 0] = X90
-    rm[:, 1:22] = a2m(standing_pose())
+    rm[:, 1:22] = a2m(standing_pose() if pose is None else pose)
     with torch.no_grad():
         out = body(rm, uniq, vertices="soles")
     transl = torch.zeros(B, 3)
@@ -91,7 +122,7 @@ def initial_stance(body: BodyModel, betas: torch.Tensor):
 
 def solve_ik(body: BodyModel, betas: torch.Tensor, tg: IKTargets, iters: int = 200, lr: float = 0.03,
              stoop: torch.Tensor | None = None, segment: torch.Tensor | None = None,
-             init: IKResult | None = None, rot_weight: float = 1.0) -> IKResult:
+             init: IKResult | None = None, rot_weight: float = 1.0, natural: bool = False) -> IKResult:
     """betas (T, 10) per frame; several clips may be solved at once, concatenated along the
     frames, with ``segment`` (T,) naming each frame's clip (smoothness stops at boundaries).
     Every term is a plain sum over frames and Adam works per element, so a clip's solution does
@@ -107,6 +138,14 @@ def solve_ik(body: BodyModel, betas: torch.Tensor, tg: IKTargets, iters: int = 2
     prior = standing_pose()
     pw = _prior_weights()
     body_pose = prior.clone().repeat(T, 1, 1)
+    if natural and tg.stance is not None:
+        prior = tg.stance
+        body_pose = tg.stance.clone()
+    if natural:
+        pw = pw.clone()
+        pw[J["neck"] - 1] = torch.tensor([0.6, 0.6, 2.0])  # nod and turn freely, little side tilt
+        pw[J["head"] - 1] = torch.tensor([0.6, 0.6, 2.0])
+    look_w = tg.look_w if (natural and tg.look_w is not None) else torch.full((T,), 0.2)
     if stoop is not None and stoop.any():
         body_pose[stoop, J["spine1"] - 1, 0] = 0.3
         body_pose[stoop, J["spine2"] - 1, 0] = 0.15
@@ -170,7 +209,20 @@ def solve_ik(body: BodyModel, betas: torch.Tensor, tg: IKTargets, iters: int = 2
         # head looks at the target: the head's forward (+z of the body frame) toward it
         fwd = R[:, 10, :, 2]
         to = torch.nn.functional.normalize(tg.look - jts[:, 10], dim=-1)
-        loss = loss + 0.2 * (1 - (fwd * to).sum(-1)).sum()
+        if natural:  # free within 15 degrees (the eyes take the rest)
+            loss = loss + 20.0 * (look_w * (0.966 - (fwd * to).sum(-1)).clamp_min(0) ** 2).sum()
+        else:
+            loss = loss + (look_w * (1 - (fwd * to).sum(-1))).sum()
+        if natural:
+            # no backward lean (the body faces -y: +y is back), at most ~3 degrees
+            loss = loss + 3000.0 * ((R[:, 9, :, 1][:, 1] - 0.05).clamp_min(0) ** 2).sum()
+            # a reaching or holding arm bends its elbow (~70 degrees) rather than locking it straight
+            for h, (ej, sgn) in enumerate(((J["left_elbow"] - 1, -1.0), (J["right_elbow"] - 1, 1.0))):
+                flex = sgn * body_pose[:, ej, 1]
+                loss = loss + 2.0 * ((tg.wrist_w[:, h] > 0) * (1.2 - flex).clamp_min(0) ** 2).sum()
+            if tg.mouth is not None and tg.mouth_w is not None:
+                lips = jts[:, 10] + R[:, 10] @ torch.tensor(MOUTH_HEAD)
+                loss = loss + 1500.0 * (tg.mouth_w * ((lips - tg.mouth) ** 2).sum(-1)).sum()
         # the torso stays upright unless a low target asks for a stoop (no side lean)
         chest_up = R[:, 9, :, 1]
         pelvis_up = R[:, 8, :, 1]

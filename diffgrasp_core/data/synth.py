@@ -26,10 +26,11 @@ from ..rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from ..rotations import rotation_about as _rot
 from .clips import Clip, write_objects_json
 from .hand import RELAXED, FINGERS, HandGeometry, joint_axes, synthesize_grasp
-from .ik import IKTargets, initial_stance, solve_ik
+from .ik import MOUTH_HEAD, IKTargets, initial_stance, solve_ik, stance_pose
 from .objects import HELD_OUT, HOLLOW, catalogue, catalogue_mesh, grasp_mesh
 
-GENERATOR_VERSION = 3  # 2: the same-hand "regrasp" program; 3: hand-over grasps also from the sides, two-hand IK pass only for two-hand clips
+GENERATOR_VERSION = 4  # 2: the same-hand "regrasp" program; 3: hand-over grasps also from the sides, two-hand IK pass only for two-hand clips; 4: stances, gaze leading the hand, upright trunk and bent elbows, the rim at the lips, grasps that hold preferred
+STANCE_SHARES = {"sides": 0.5, "front": 0.3, "hips": 0.2}
 FPS = 15.0
 N_SUBJECTS = 10
 TEST_SUBJECTS = ("s9", "s10")
@@ -37,6 +38,10 @@ PROGRAMS = ("lift_place", "carry", "to_mouth", "inspect", "shake", "pour")
 HANDOVER_SHARE = 0.15
 SWITCH_SHARE = 0.12
 REGRASP_SHARE = 0.12  # put down, let go, take it again with the same hand
+# brought to the mouth (drunk from, eaten, brushed with); anything else is looked at instead
+MOUTH_OBJECTS = ("bottle", "can_tall", "toothbrush", "ycb_005_tomato_soup_can", "ycb_011_banana", "ycb_012_strawberry",
+                 "ycb_013_apple", "ycb_014_lemon", "ycb_015_peach", "ycb_016_pear", "ycb_017_orange", "ycb_018_plum",
+                 "ycb_025_mug", "ycb_030_fork", "ycb_031_spoon", "ycb_065-c_cups", "ycb_065-f_cups", "ycb_065-j_cups")
 J = fmt.JOINT_INDEX
 
 
@@ -107,13 +112,13 @@ def _program_keys(rng, program: str, P0: np.ndarray, t0: float, ref: dict, hand:
     """Held-phase keyframes from P0 (on the table, at time t0) back to a pose on the table.
     Targets are chosen for the wrist (comfortably in front of the body) and turned into object
     positions with ``off`` = object origin - wrist at the pick-up.
-    Returns (keys, end time, optional shake parameters)."""
+    Returns (keys, end time, {"shake": its parameters, "mouth": (from, to, lips target)})."""
     keys = [(t0, P0)]
     t = t0 + rng.uniform(0.15, 0.3)
     keys.append((t, P0))  # settle the grasp
     R0, c0 = P0[:3, :3], P0[:3, 3]
     sx = -1.0 if hand == "right" else 1.0  # the body's right is -x
-    chest = np.array([ref["chest"][0] + sx * 0.12, ref["chest"][1] - rng.uniform(0.32, 0.42),
+    chest = np.array([ref["chest"][0] + sx * 0.12, ref["chest"][1] - rng.uniform(0.25, 0.35),
                       ref["chest"][2] - rng.uniform(0.05, 0.2)]) + off
     lift = c0 + np.array([0, 0, rng.uniform(0.12, 0.3)])
 
@@ -127,7 +132,7 @@ def _program_keys(rng, program: str, P0: np.ndarray, t0: float, ref: dict, hand:
         t += rng.uniform(*dur)
         keys.append((t, keys[-1][1]))
 
-    shake = None
+    extra: dict = {}
     if program == "lift_place":
         go(lift)
         hold()
@@ -138,10 +143,17 @@ def _program_keys(rng, program: str, P0: np.ndarray, t0: float, ref: dict, hand:
             go(p, _rot([0, 0, 1], rng.uniform(-0.5, 0.5)) @ R0, dur=(0.7, 1.3))
             hold((0.1, 0.5))
     elif program == "to_mouth":
-        mouth = ref["mouth"] + np.array([sx * 0.02, -rng.uniform(0.12, 0.18), -0.06])
+        # tilted toward the face (the body faces -y), the rim's edge nearest the face brought 4-6
+        # cm in front of the resting lips: the head comes forward to meet it
+        Rm = _rot([1, 0, 0], -rng.uniform(0.35, 0.8)) @ R0
+        v = ref["verts"] @ Rm.T
+        rim = v[np.argmax(v[:, 2] + 0.5 * v[:, 1])]
+        meet = ref["lips"] + np.array([sx * 0.01, -rng.uniform(0.04, 0.06), 0.0])
         go(chest)
-        go(mouth, _rot([1, 0, 0], rng.uniform(0.3, 0.8)) @ R0)  # tilted toward the face
-        hold((0.4, 1.0))
+        go(meet - rim, Rm)
+        t_at = t
+        hold((0.5, 1.0))
+        extra["mouth"] = (t_at, t, meet)
         go(chest)
     elif program == "inspect":
         go(chest)
@@ -158,7 +170,7 @@ def _program_keys(rng, program: str, P0: np.ndarray, t0: float, ref: dict, hand:
         amp = rng.uniform(0.025, 0.05)
         d = rng.standard_normal(3)
         d /= np.linalg.norm(d)
-        shake = (t_s, t_s + dur, freq, amp, d)
+        extra["shake"] = (t_s, t_s + dur, freq, amp, d)
     elif program == "pour":
         go(chest + np.array([0, -0.05, 0.05]))
         ax = np.array([0, 1.0, 0]) if rng.random() < 0.5 else np.array([1.0, 0, 0])
@@ -177,7 +189,7 @@ def _program_keys(rng, program: str, P0: np.ndarray, t0: float, ref: dict, hand:
     Rp = _rot([0, 0, 1], rng.uniform(-0.4, 0.4)) @ R0
     go(place + np.array([0, 0, 0.06]), Rp)
     go(place, Rp, dur=(0.4, 0.6))
-    return keys, t, shake
+    return keys, t, extra
 
 
 def _handover_keys(rng, P0: np.ndarray, t0: float, ref: dict, first: str, off: np.ndarray):
@@ -315,11 +327,12 @@ def make_clips(indices, seed: int, body: BodyModel, objects: dict, geoms: dict,
     if not live:
         return out
     cat = lambda name: torch.cat([getattr(prepared[k][0]["tg"], name) for k in live])  # noqa: E731
-    tg = IKTargets(cat("wrist_pos"), cat("wrist_rot"), cat("wrist_w"), cat("look"), cat("hands"))
+    tg = IKTargets(cat("wrist_pos"), cat("wrist_rot"), cat("wrist_w"), cat("look"), cat("hands"), cat("look_w"),
+                   cat("mouth"), cat("mouth_w"), cat("stance"))
     betas = torch.cat([prepared[k][0]["bt"].expand(prepared[k][0]["T"], -1) for k in live])
     stoop = torch.cat([prepared[k][0]["low"] for k in live])
     segment = torch.cat([torch.full((prepared[k][0]["T"],), k) for k in live])
-    res = solve_ik(body, betas, tg, stoop=stoop, segment=segment, iters=ik_iters)
+    res = solve_ik(body, betas, tg, stoop=stoop, segment=segment, iters=ik_iters, natural=True)
     res = _refine_two_handed(body, betas, tg, res, segment, [prepared[k][0] for k in live])
     start = 0
     for k in live:
@@ -363,8 +376,8 @@ def _refine_two_handed(body, betas, tg, res, segment, ctxs):
         fj = J["left_wrist"] if fi == 0 else J["right_wrist"]
         wpos[idx, fi] = out.joints[idx, fj]
         wrot[idx, fi] = out.transforms[idx, fj, :3, :3]
-    tg2 = IKTargets(wpos, wrot, tg.wrist_w * 3, tg.look, tg.hands)
-    res2 = solve_ik(body, betas, tg2, iters=60, lr=0.005, segment=segment, init=res, rot_weight=60.0)
+    tg2 = IKTargets(wpos, wrot, tg.wrist_w * 3, tg.look, tg.hands, tg.look_w, tg.mouth, tg.mouth_w, tg.stance)
+    res2 = solve_ik(body, betas, tg2, iters=60, lr=0.005, segment=segment, init=res, rot_weight=60.0, natural=True)
     # the other clips of the batch keep the first pass (a clip must not depend on its batch)
     pick = lambda a, b: torch.where(refined.reshape(-1, *[1] * (a.dim() - 1)), b, a)  # noqa: E731
     return type(res)(pick(res.poses, res2.poses), pick(res.transl, res2.transl), pick(res.wrist_err, res2.wrist_err),
@@ -455,6 +468,19 @@ def hand_targets(times: np.ndarray, P: np.ndarray, grasps: dict, timing: dict, h
     return wpos, wrot, ww, hands_aa
 
 
+def gaze_targets(times: np.ndarray, C: np.ndarray, timing: dict, joints0: np.ndarray, idle0: float, rng):
+    """Where the head looks (T, 3) and how firmly (T,): ahead and a little down at first, turning
+    to the object's centre (C (T, 4, 4): its pose, translation the centre) 0.2-0.4 s before the
+    first hand moves, following it while handled, back ahead after the last release."""
+    head = joints0[J["head"]]
+    ahead = head + np.array([0.0, -2.0, -0.6])
+    t_on = max(0.0, idle0 - rng.uniform(0.2, 0.4))  # the first hand leaves the stance at idle0
+    t_last = max(iv[2] for v in timing.values() for iv in intervals(v)) + rng.uniform(0.3, 0.6)
+    w = _minjerk((times - t_on) / 0.35) * (1 - _minjerk((times - t_last) / 0.6))
+    look = ahead[None] * (1 - w[:, None]) + C[:, :3, 3] * w[:, None]
+    return look, 0.3 + 0.7 * w
+
+
 def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: dict,
                  grasp_sdfs: dict | None = None) -> tuple[dict | None, dict]:
     """Everything before the IK: scene, grasps, object trajectory, wrist targets."""
@@ -467,11 +493,19 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
     sub = int(rng.integers(N_SUBJECTS))
     betas = subject_betas(sub)
     bt = torch.as_tensor(betas)[None]
-    tr0, joints0, wrist0 = initial_stance(body, bt)
+    names = list(STANCE_SHARES)
+    stance_name = names[rng.choice(len(names), p=list(STANCE_SHARES.values()))]
+    jitter = np.zeros((21, 3))
+    arm = [J[f"{s}_{k}"] - 1 for s in ("left", "right") for k in ("shoulder", "elbow")]
+    jitter[arm] = rng.normal(0, 0.06, (len(arm), 3))
+    stance = stance_pose(stance_name, jitter)
+    tr0, joints0, wrist0 = initial_stance(body, bt, stance)
     joints0 = joints0[0].numpy()
     height = float(joints0[J["head"], 2]) + 0.1
-    ref = {"chest": joints0[J["spine3"]], "mouth": joints0[J["head"]] + np.array([0, -0.08, -0.06]),
-           "shoulder": {"left": joints0[J["left_shoulder"]], "right": joints0[J["right_shoulder"]]}}
+    mh = np.asarray(MOUTH_HEAD)
+    ref = {"chest": joints0[J["spine3"]], "lips": joints0[J["head"]] + np.array([mh[0], -mh[2], mh[1]]),
+           "shoulder": {"left": joints0[J["left_shoulder"]], "right": joints0[J["right_shoulder"]]},
+           "verts": np.asarray(g.vertices, np.float64)}
     table_h = float(rng.uniform(0.68, 0.95)) * height / 1.7
     extent = np.ptp(g.vertices, 0)
     large = obj.grasp == "large"
@@ -485,6 +519,8 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
     else:
         hands = choose_hand(x0, rng)
         program = PROGRAMS[rng.integers(len(PROGRAMS))]
+        if program == "to_mouth" and oid not in MOUTH_OBJECTS:
+            program = "inspect"
         u = rng.random()
         if extent.max() >= 0.15 and u < HANDOVER_SHARE:  # two hands fit on long objects only
             program = "handover"  # picked up by one hand, passed to the other, put down by it
@@ -494,7 +530,8 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
             hands = (hands[0], "left" if hands[0] == "right" else "right")
         elif u > 1 - SWITCH_SHARE - REGRASP_SHARE:
             program = "regrasp"  # put down, released and taken again by the same hand
-    info.update(object=oid, subject=f"s{sub + 1}", hands=list(hands), program=program, table_h=table_h)
+    info.update(object=oid, subject=f"s{sub + 1}", hands=list(hands), program=program, table_h=table_h,
+                stance=stance_name)
 
     # grasps in the object frame
     sdf = g.sdf_grid(64)
@@ -514,14 +551,14 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
             kind = "pinch"
         else:
             kind = "power" if rng.random() < 0.8 else "top"
-        gr = synthesize_grasp(hand, gsdf, extent, kind, a_obj, rng)
+        gr = synthesize_grasp(hand, gsdf, extent, kind, a_obj, rng, tries=10, prefer_hold=True)
         if gr is None:
             info["reject"] = "grasp"
             return None, info
         grasps[h] = gr
 
     # timeline: per hand (t_pre, t_grasp, t_release, retreat)
-    idle0 = rng.uniform(0.2, 0.6)
+    idle0 = rng.uniform(0.4, 0.8)
     reach = rng.uniform(0.7, 1.2)
     t_grasp = idle0 + reach
     first = hands[0] if program in ("handover", "switch") else hands[-1]  # the hand the object follows first
@@ -529,7 +566,7 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
     off = P0[:3, 3] - (P0 @ _T(prim.R_ow, prim.t_ow))[:3, 3]
     off[2] = 0.0 if large else off[2]
     timing = {}
-    shake = None
+    extra: dict = {}
     if program == "handover":
         keys, t_b, t_place, H = _handover_keys(rng, P0, t_grasp, ref, first, off)
         second = hands[1]
@@ -548,7 +585,8 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
         sh = ref["shoulder"][second]
         a_obj = M[:3, :3].T @ np.array([M[0, 3] - sh[0], M[1, 3] - sh[1], 0.0])
         kind = "top" if (obj.grasp == "flat" or extent[2] < 0.045) else ("pinch" if obj.grasp == "pinch" else "power")
-        gb = synthesize_grasp(hand_b, gsdf, extent, kind, a_obj / np.linalg.norm(a_obj), rng)
+        gb = synthesize_grasp(hand_b, gsdf, extent, kind, a_obj / np.linalg.norm(a_obj), rng, tries=10,
+                              prefer_hold=True)
         if gb is None:
             info["reject"] = "grasp"
             return None, info
@@ -561,7 +599,7 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
         t_release = t_place + rng.uniform(0.1, 0.25)
         timing[first] = [(t_grasp - 0.3, t_grasp, t_let_go, 0.0), (t_again - 0.3, t_again, t_release, rng.uniform(0.7, 1.1))]
     else:
-        keys, t_place, shake = _program_keys(rng, program, P0, t_grasp, ref, first, off)
+        keys, t_place, extra = _program_keys(rng, program, P0, t_grasp, ref, first, off)
         t_release = t_place + rng.uniform(0.1, 0.25)
         retreat = rng.uniform(0.7, 1.1)
         for h in hands:
@@ -574,8 +612,8 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
     times = np.arange(int(np.floor(t_end * FPS)) + 1) / FPS
     T = len(times)
     P = interpolate_keys(keys, times)
-    if shake is not None:
-        ts, te, freq, amp, d = shake
+    if "shake" in extra:
+        ts, te, freq, amp, d = extra["shake"]
         m = (times > ts) & (times < te)
         env = np.sin(np.pi * (times[m] - ts) / (te - ts)) ** 2
         P[m, :3, 3] += (amp * env * np.sin(2 * np.pi * freq * (times[m] - ts)))[:, None] * d
@@ -583,8 +621,16 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
     held = np.any(np.stack(list(held_h.values())), 0)
 
     wpos, wrot, ww, hands_aa = hand_targets(times, P, grasps, timing, held_h, wrist0, first, idle0, rng)
-    look = torch.as_tensor(P[:, :3, 3] + P[:, :3, :3] @ g.centroid, dtype=torch.float32)
-    tg = IKTargets(wpos, wrot, ww, look, torch.as_tensor(hands_aa, dtype=torch.float32))
+    look, look_w = gaze_targets(times, P @ _T(np.eye(3), g.centroid), timing, joints0, idle0, rng)
+    mouth, mouth_w = torch.zeros(T, 3), torch.zeros(T)
+    if "mouth" in extra:  # the lips meet the rim while it is there
+        ta, tb, meet = extra["mouth"]
+        at = (times >= ta - 0.1) & (times <= tb + 0.1)
+        mouth[at] = torch.as_tensor(meet, dtype=torch.float32)
+        mouth_w[at] = 1.0
+    tg = IKTargets(wpos, wrot, ww, torch.as_tensor(look, dtype=torch.float32),
+                   torch.as_tensor(hands_aa, dtype=torch.float32), look_w=torch.as_tensor(look_w, dtype=torch.float32),
+                   mouth=mouth, mouth_w=mouth_w, stance=stance.expand(T, -1, -1).clone())
     low = torch.as_tensor(wpos[:, :, 2].min(1).values < 0.8 * height / 1.7)
     ctx = dict(T=T, tg=tg, low=low, bt=bt, held=held, held_h=held_h, first=first, grasps=grasps, hands=hands, P=P,
                sdf=sdf, sub=sub,
@@ -621,6 +667,10 @@ def finish_clip(ctx: dict, res, body: BodyModel, info: dict) -> tuple[Clip | Non
     V = out.vertices.numpy()
     clip_info = gate(body, V, out.joints.numpy(), obj_rot, obj_tr, sdf, ctx["held_h"], grasps)
     contact = clip_info.pop("contact_labels")
+    clip_info.update(posture_gate(res.poses.numpy(), held))
+    if clip_info.get("posture_reject"):
+        r = clip_info.pop("posture_reject")
+        clip_info["reject"] = ", ".join(x for x in (clip_info.get("reject"), r) if x)
     info.update(clip_info)
     if clip_info.get("reject"):
         info["reject"] = clip_info["reject"]
@@ -641,6 +691,34 @@ def finish_clip(ctx: dict, res, body: BodyModel, info: dict) -> tuple[Clip | Non
                 extra={"program": program, "hands": "+".join(hands), "table_h": table_h,
                        "generator_version": GENERATOR_VERSION})
     return clip, info
+
+
+LEAN_BACK_MAX_DEG = 8.0
+JOINT_EXCESS_MAX_DEG = 5.0
+
+
+def posture_gate(poses: np.ndarray, held: np.ndarray) -> dict:
+    """The trunk's backward lean while holding (95th percentile, degrees) and the body joints'
+    largest excess over their range (``body.joint_range``; wrists reported, not gated)."""
+    from ..body.joint_range import body_excess
+    from ..naturalness import global_rotations
+
+    G = global_rotations(poses[:, :22])
+    up, pf = G[:, J["spine3"], :, 1], G[:, 0, :, 2].copy()
+    pf[:, 2] = 0
+    pf /= np.maximum(np.linalg.norm(pf, axis=-1, keepdims=True), 1e-9)
+    lean = np.degrees(np.arctan2(-(up * pf).sum(-1), up[:, 2]))
+    ex = body_excess(poses)
+    res = {"lean_back_deg": float(np.percentile(lean[held], 95)) if held.any() else 0.0,
+           "joint_excess_deg": float(ex[:, :-2].max()), "wrist_out_of_range_pct": float((ex[:, -2:] > 0).mean() * 100)}
+    why = []
+    if res["lean_back_deg"] > LEAN_BACK_MAX_DEG:
+        why.append("leans back")
+    if res["joint_excess_deg"] > JOINT_EXCESS_MAX_DEG:
+        why.append("joint range")
+    if why:
+        res["posture_reject"] = ", ".join(why)
+    return res
 
 
 def gate(body: BodyModel, V, joints, obj_rot, obj_tr, sdf, held_h, grasps) -> dict:
@@ -824,7 +902,8 @@ def write_manifest(out: Path, seed: int) -> dict:
         if "reject" in l:
             key = l["reject"].split(" (")[0]
             rejects[key] = rejects.get(key, 0) + 1
-    metric_keys = ("pen_p95_mm", "sliding_mm_s", "support", "foot_skate_mm_s", "floor_pen_mm", "body_pen_mm", "wrist_err_mm", "seconds")
+    metric_keys = ("pen_p95_mm", "sliding_mm_s", "support", "foot_skate_mm_s", "floor_pen_mm", "body_pen_mm", "wrist_err_mm",
+                   "lean_back_deg", "joint_excess_deg", "wrist_out_of_range_pct", "seconds")
     dist = {}
     for k in metric_keys:
         v = np.array([l[k] for l in kept.values() if k in l], float)

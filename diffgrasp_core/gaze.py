@@ -1,0 +1,116 @@
+"""The head takes part: after sampling (and the grasp lock), the neck and head turn so the face
+points at the object while a hand reaches for it or handles it.
+
+Where to look: frames where the object moves or is held in the air, or a hand is within
+``NEAR_M`` of it, widened ``LEAD_S`` earlier (gaze leads the hand) and ``TRAIL_S`` later; the
+weight ramps in and out over ``RAMP_S`` (no snap). How: per frame, the minimal rotation taking
+the head's forward direction toward the object's centre, less ``FREE_DEG`` (the eyes cover
+that), scaled by the weight, shared by the neck (60%) and the head (40%), each kept within its
+anatomical range (``body.joint_range``). Only the neck and head (and so the jaw and eyes) move:
+no hand moves, no contact changes.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .body import smplx_format as fmt
+from .body.joint_range import BODY_LIMITS_DEG
+
+J = fmt.JOINT_INDEX
+NEAR_M = 0.12
+LEAD_S = 0.35
+TRAIL_S = 0.3
+RAMP_S = 0.35
+FREE_DEG = 12.0
+SHARE = {"neck": 0.6, "head": 0.4}
+
+
+def attention_weights(need: np.ndarray, hand_dist: np.ndarray, fps: float) -> np.ndarray:
+    """(T,) 0..1: how firmly the head looks at the object in each frame (see module doc);
+    need (T,) bool frames that need a hand, hand_dist (T,) the nearest hand's distance (m)."""
+    T = len(need)
+    on = np.asarray(need, bool) | (np.asarray(hand_dist) < NEAR_M)
+    if not on.any():
+        return np.zeros(T)
+    lead, trail = int(round(LEAD_S * fps)), int(round(TRAIL_S * fps))
+    idx = np.flatnonzero(on)
+    wide = np.zeros(T, bool)
+    for a in idx:
+        wide[max(0, a - lead):min(T, a + trail + 1)] = True
+    k = max(1, int(round(RAMP_S * fps)))
+    ker = np.ones(k) / k
+    w = np.convolve(np.pad(wide.astype(float), (k, k), mode="edge"), ker, mode="same")[k:-k]
+    return np.clip(w, 0.0, 1.0)
+
+
+def _rodrigues(axis: np.ndarray, ang: np.ndarray) -> np.ndarray:
+    """(T, 3) unit axes, (T,) angles -> (T, 3, 3)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(axis * ang[:, None]).as_matrix()
+
+
+def _clamp_local(R: np.ndarray, name: str) -> np.ndarray:
+    """(T, 3, 3) local rotations of joint ``name`` kept within its Euler-angle range."""
+    from scipy.spatial.transform import Rotation
+
+    lim = np.radians(np.array(BODY_LIMITS_DEG[name], float))
+    e = Rotation.from_matrix(R).as_euler("XYZ")
+    return Rotation.from_euler("XYZ", np.clip(e, lim[:, 0], lim[:, 1])).as_matrix()
+
+
+def look_at(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, target: np.ndarray,
+            weight: np.ndarray) -> torch.Tensor:
+    """rotmats (T, 55, 3, 3) local (joint 0 in the world), transl (T, 3); target (T, 3) world
+    points; weight (T,) 0..1 -> new rotmats with the neck and head turned toward the target."""
+    weight = np.asarray(weight, float)
+    if not (weight > 0).any():
+        return rotmats
+    out = rotmats.clone()
+    with torch.no_grad():
+        rest = body.rest_joints(torch.as_tensor(betas, dtype=rotmats.dtype).reshape(1, -1))[0]
+        jts, A = body.forward_kinematics(rotmats[:, :22], rest[None, :22].expand(len(rotmats), -1, -1))
+    G = A[:, :, :3, :3].double().numpy()  # (T, 22, 3, 3) world rotations
+    head_pos = jts[:, J["head"]].double().numpy() + transl.double().numpy()
+    fwd = G[:, J["head"], :, 2]
+    d = np.asarray(target, float) - head_pos
+    d /= np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
+    axis = np.cross(fwd, d)
+    s = np.linalg.norm(axis, axis=-1)
+    ang = np.arctan2(s, (fwd * d).sum(-1))
+    axis = axis / np.maximum(s, 1e-9)[:, None]
+    turn = np.maximum(ang - np.radians(FREE_DEG), 0.0) * weight  # (T,) the swing, world frame
+    S_neck = _rodrigues(axis, SHARE["neck"] * turn)
+    S_all = _rodrigues(axis, turn)
+    P = G[:, J["spine3"]]
+    N = np.einsum("tij,tjk->tik", S_neck, G[:, J["neck"]])
+    neck = _clamp_local(np.einsum("tji,tjk->tik", P, N), "neck")
+    N = np.einsum("tij,tjk->tik", P, neck)
+    H = np.einsum("tij,tjk->tik", S_all, G[:, J["head"]])
+    head = _clamp_local(np.einsum("tji,tjk->tik", N, H), "head")
+    out[:, J["neck"]] = torch.as_tensor(neck, dtype=rotmats.dtype)
+    out[:, J["head"]] = torch.as_tensor(head, dtype=rotmats.dtype)
+    return out
+
+
+def look_pass(scene, res, cancel=None) -> None:
+    """Turn every candidate's head toward the object (``sampling.SampleResult``, 15 Hz, in place)."""
+    from .metrics import need_hand_frames
+    from .guidance import check_cancel
+
+    R = scene.obj_rot.double().numpy()
+    t = scene.obj_transl.double().numpy()
+    need = need_hand_frames(R, t)
+    centre = t + R @ np.asarray(scene.geom.centroid, float)
+    wrists = [J["left_wrist"], J["right_wrist"]]
+    rest = scene.body.rest_joints(scene.betas.reshape(1, -1).to(res.rotmats.dtype))[0]
+    for i in range(res.rotmats.shape[0]):
+        check_cancel(cancel)
+        with torch.no_grad():
+            jts, _ = scene.body.forward_kinematics(res.rotmats[i, :, :22], rest[None, :22].expand(scene.frames, -1, -1))
+        w = (jts[:, wrists] + res.transl[i][:, None]).double().numpy()  # (T, 2, 3)
+        local = np.einsum("tji,tkj->tki", R, w - t[:, None])
+        d = scene.sdf.query(torch.as_tensor(local.reshape(-1, 3), dtype=torch.float32)).numpy().reshape(-1, 2)
+        weight = attention_weights(need, d.min(1), 15.0)
+        res.rotmats[i] = look_at(scene.body, scene.betas, res.rotmats[i], res.transl[i], centre, weight)

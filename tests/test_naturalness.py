@@ -1,0 +1,154 @@
+"""Naturalness metrics (naturalness.py) and the anatomical joint table (body/joint_range.py) on
+hand-made motions: a standing body whose joints are set by hand, an object resting then lifted."""
+import numpy as np
+import pytest
+import torch
+
+from diffgrasp_core.body import smplx_format as fmt
+from diffgrasp_core.data.ik import X90, stance_pose
+from diffgrasp_core.naturalness import (POP_RAD_S2, angular_acceleration, global_rotations, mouth_points,
+                                        naturalness_metrics)
+from diffgrasp_core.rotations import matrix_to_axis_angle
+
+J = fmt.JOINT_INDEX
+T = 40
+
+
+@pytest.fixture(scope="module")
+def body():
+    from diffgrasp_core.body.model import load_body_model
+
+    return load_body_model()
+
+
+@pytest.fixture(scope="module")
+def cube():
+    import trimesh
+
+    from diffgrasp_core.geometry import object_from_arrays
+
+    m = trimesh.creation.box((0.06, 0.06, 0.06))
+    return object_from_arrays(m.vertices, m.faces, "cube")
+
+
+def _standing(T=T):
+    """(T, 55, 3) poses of a relaxed stance facing -y."""
+    p = np.zeros((T, 55, 3))
+    p[:, 0] = matrix_to_axis_angle(X90).numpy()
+    p[:, 1:22] = stance_pose("sides").numpy()
+    return p
+
+
+def _geometry(body, poses, cube, obj_pos):
+    from diffgrasp_core.api import motion_geometry
+    from diffgrasp_core.geometry import cached_sdf
+
+    R = np.repeat(np.eye(3)[None], len(poses), 0)
+    trans = np.zeros((len(poses), 3))
+    trans[:, 2] = 1.2
+    return motion_geometry(body, poses, trans, np.zeros(10), cube, R, np.asarray(obj_pos, float), cached_sdf(cube))
+
+
+def _rest_then_lift(start=(0.0, -0.45, 1.0), rest=15):
+    t = np.arange(T)
+    pos = np.tile(np.asarray(start, float), (T, 1))
+    pos[rest:, 2] += 0.01 * (t[rest:] - rest)
+    return pos
+
+
+def test_reach_start_and_gaze(body, cube):
+    poses = _standing()
+    m = _geometry(body, poses, cube, _rest_then_lift())
+    out = naturalness_metrics(m)
+    assert out["reach_start_cm"] > 10  # the hands hang at the sides, the object rests in front
+    assert out["gaze_deg"] > 35  # the head looks ahead, not down at the object
+    # nod the head toward the object (it lies ahead and below): the gaze angle drops
+    nod = poses.copy()
+    nod[:, J["neck"], 0] = 0.45
+    nod[:, J["head"], 0] = 0.35
+    out2 = naturalness_metrics(_geometry(body, nod, cube, _rest_then_lift()))
+    assert out2["gaze_deg"] < out["gaze_deg"] - 25
+    # an object that never rests first has no reach-in
+    assert np.isnan(naturalness_metrics(_geometry(body, poses, cube, _rest_then_lift(rest=0)))["reach_start_cm"])
+
+
+def _in_hand(body, poses, cube):
+    """The object at the right hand's vertices (touching), rising 2 mm a frame: held while it moves."""
+    m = _geometry(body, poses, cube, _rest_then_lift())
+    c = m.vertices[:, m.hand_ids[1]].mean(1)
+    return c + np.arange(len(c))[:, None] * np.array([0.0, 0.0, 0.002])
+
+
+def test_lean_back_sign_and_size(body, cube):
+    poses = _standing()
+    base = naturalness_metrics(_geometry(body, poses, cube, _in_hand(body, poses, cube)))
+    assert abs(base["lean_back_deg"]) < 4
+    back = poses.copy()
+    back[:, J["spine1"], 0] = -np.radians(20)  # x- = the trunk tilts backward
+    out = naturalness_metrics(_geometry(body, back, cube, _in_hand(body, back, cube)))
+    assert 15 < out["lean_back_deg"] < 25
+    fwd = poses.copy()
+    fwd[:, J["spine1"], 0] = np.radians(20)
+    assert naturalness_metrics(_geometry(body, fwd, cube, _in_hand(body, fwd, cube)))["lean_back_deg"] < -15
+
+
+def test_joint_table(body, cube):
+    from diffgrasp_core.body.joint_range import BODY_LIMITS_DEG, body_excess
+
+    for name in ("sides", "front", "hips"):  # every stance is within the table
+        p = np.zeros((1, 55, 3))
+        p[0, 1:22] = stance_pose(name).numpy()
+        assert body_excess(p).max() == 0, name
+    p = _standing(2)
+    p[1, J["left_knee"], 0] = -0.6  # the knee bent forward: impossible
+    p[1, J["right_elbow"], 1] = -0.8  # the elbow bent backward
+    ex = body_excess(p)
+    names = list(BODY_LIMITS_DEG)
+    assert ex[0].max() == 0
+    assert ex[1, names.index("left_knee")] > 25 and ex[1, names.index("right_elbow")] > 15
+    m = _geometry(body, np.repeat(p[1:], T, 0), cube, _rest_then_lift())
+    out = naturalness_metrics(m)
+    assert out["joint_out_of_range_pct"] > 0 and out["joint_excess_max_deg"] > 25
+
+
+def test_pops_and_angular_acceleration():
+    p = _standing()
+    t = np.arange(T) / 15.0
+    p[:, J["right_elbow"], 1] = 0.3 + 0.5 * np.sin(t)  # smooth
+    acc = angular_acceleration(p, 15.0)
+    assert acc.max() < 5
+    p[20:, J["right_elbow"], 1] += 1.0  # a 57-degree snap within one frame
+    acc = angular_acceleration(p, 15.0)
+    assert acc.max() > POP_RAD_S2
+
+
+def test_elbow_mouth_and_steps(body, cube):
+    poses = _standing()
+    m = _geometry(body, poses, cube, _rest_then_lift())
+    G = global_rotations(poses)
+    lips = mouth_points(m.joints, G)
+    head = m.joints[:, J["head"]]
+    # the lips sit in front of and below the head joint
+    assert np.all((lips - head)[:, 1] < -0.07) and np.all((lips - head)[:, 2] < 0)
+    # an object held 2 cm from the lips: the mouth metric reads ~2 cm
+    at_mouth = lips + np.array([0.0, -0.05, 0.0])
+    out = naturalness_metrics(_geometry(body, poses, cube, at_mouth))
+    assert 1.0 < out["mouth_cm"] < 3.0
+    assert np.isnan(naturalness_metrics(m)["mouth_cm"])  # never near the head
+    # feet: one lift of the left foot -> one step; planted feet do not skate
+    lift = poses.copy()
+    lift[15:25, J["left_hip"], 0] = -0.5
+    lift[15:25, J["left_knee"], 0] = 1.0
+    out = naturalness_metrics(_geometry(body, lift, cube, _rest_then_lift()))
+    assert out["steps"] == 1 and out["foot_skate_planted_mm_s"] < 1
+    assert naturalness_metrics(m)["steps"] == 0
+
+
+def test_posture_gate_rejects_a_backward_lean():
+    from diffgrasp_core.data.synth import posture_gate
+
+    p = _standing()
+    held = np.ones(T, bool)
+    assert "posture_reject" not in posture_gate(p, held)
+    p[:, J["spine1"], 0] = -np.radians(15)
+    assert posture_gate(p, held)["posture_reject"] == "leans back"
