@@ -87,7 +87,7 @@ def render_row(spec: str, frames_n: int, res: int, tmp: Path, k: int) -> list[tu
         p = tmp / f"r{k}_{i}.png"
         sc.render.filepath = str(p)
         bpy.ops.render.render(write_still=True)
-        out.append((p, f"{label if i == 0 else ''} f{f} lean {lean[i]:+.0f} gaze {gaze[i]:.0f}"))
+        out.append((p, (f"{label}\n" if i == 0 else "\n") + f"f{f} lean {lean[i]:+.0f} gaze {gaze[i]:.0f}"))
     return out
 
 

@@ -18,7 +18,8 @@ import numpy as np
 COLS = [("reach_start_cm", "{:.1f}"), ("reach_peak_frac", "{:.2f}"), ("gaze_deg", "{:.0f}"), ("lean_back_deg", "{:.1f}"),
         ("joint_out_of_range_pct", "{:.2f}"), ("joint_excess_max_deg", "{:.0f}"), ("pops", "{:.2f}"),
         ("ang_acc_p99", "{:.0f}"), ("elbow_flex_deg", "{:.0f}"), ("mouth_cm", "{:.1f}"), ("steps", "{:.2f}"),
-        ("foot_skate_planted_mm_s", "{:.1f}"), ("jerk", "{:.1f}"), ("hold_ratio", "{:.3f}")]
+        ("foot_skate_planted_mm_s", "{:.1f}"), ("jerk", "{:.1f}"), ("hold_ratio", "{:.3f}"), ("contact_f1", "{:.3f}"),
+        ("hand_penetration_p95_mm", "{:.2f}"), ("in_grasp_sliding_mm_s", "{:.1f}"), ("seconds", "{:.1f}")]
 
 
 def table(rows: list[dict]) -> list[str]:
@@ -62,7 +63,7 @@ def main(argv=None) -> int:
     from diffgrasp_core.data.clips import read_dataset
     from diffgrasp_core.evaluation import _start, geometry_of, test_clips
     from diffgrasp_core.geometry import load_object
-    from diffgrasp_core.metrics import plausibility_metrics
+    from diffgrasp_core.metrics import paper_metrics, plausibility_metrics
     from diffgrasp_core.naturalness import naturalness_metrics
 
     motions = Path(args.motions) if args.motions else out.parent / (out.stem + "_motions")
@@ -72,10 +73,12 @@ def main(argv=None) -> int:
     have = {(r["split"], r["clip"], r["setting"]) for r in done}
     out.parent.mkdir(parents=True, exist_ok=True)
 
-    def score(poses, transl, betas, g, sdf, c):
+    def score(poses, transl, betas, g, sdf, c, truth=None):
         m = geometry_of(body, poses, transl, betas, g, c.obj_rot, c.obj_transl, sdf)
         row = plausibility_metrics(m)
         row.update(naturalness_metrics(m))
+        if truth is not None:  # a generated motion: also the paper's metrics against the clip
+            row.update(paper_metrics(m, truth))
         return row
 
     for i, c in enumerate(clips):
@@ -102,8 +105,9 @@ def main(argv=None) -> int:
                 dt = time.perf_counter() - t0
                 mo.save(f)
                 poses, trans, betas = mo.poses.reshape(-1, 55, 3), mo.trans, mo.betas
+            truth = geometry_of(body, c.poses, c.transl, c.betas, g, c.obj_rot, c.obj_transl, sdf)
             rows.append({"setting": args.setting, "program": str(c.extra.get("program", "")), "seconds": dt,
-                         **score(poses, trans, betas, g, sdf, c)})
+                         **score(poses, trans, betas, g, sdf, c, truth)})
         with out.open("a") as fh:
             for r in rows:
                 fh.write(json.dumps({"split": args.split, "clip": c.clip_id, "object": c.object_id, "clip_index": i,

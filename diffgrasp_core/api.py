@@ -503,10 +503,10 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
         report(0.9, "grasp lock")
         t1 = time.perf_counter()
         plans = grasp_lock.lock_result(scene, res, cancel, settle_gap=cfg.lock_settle, support=cfg.lock_support,
-                                           lean=cfg.lock_lean, close_fingers=cfg.lock_close)
+                                           lean=cfg.lock_lean, close_fingers=cfg.lock_close, upright=cfg.upright)
         timings["lock"] = time.perf_counter() - t1
     if cfg.look and baseline is None:
-        from .gaze import look_pass
+        from .posture import look_pass
 
         t1 = time.perf_counter()
         look_pass(scene, res, cancel)

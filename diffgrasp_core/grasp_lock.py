@@ -725,10 +725,12 @@ def lock(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
 
 
 def lock_result(scene, res, cancel=None, settle_gap: float | None = 0.001, support: int = 15,
-                lean: bool = True, close_fingers: bool = True) -> list[LockPlan]:
+                lean: bool = True, close_fingers: bool = True, upright: bool = False) -> list[LockPlan]:
     """Lock every candidate of a sampling result (``sampling.SampleResult``, 15 Hz) in place;
     returns each candidate's plan (for the request's frames). ``close_fingers``: each held
-    segment's hand is closed on the object with opposition first (``finger_closure``)."""
+    segment's hand is closed on the object with opposition first (``finger_closure``);
+    ``upright``: after planning (on the motion as sampled), the trunk is set upright
+    (``posture.upright``) before the arms are solved onto the grasps."""
     plans = []
     closer = None
     if close_fingers:
@@ -739,6 +741,10 @@ def lock_result(scene, res, cancel=None, settle_gap: float | None = 0.001, suppo
         check_cancel(cancel)
         lp = plan(scene.body, scene.betas, res.rotmats[i], res.transl[i], scene.obj_rot, scene.obj_transl, scene.sdf,
                   scene.hand_ids, settle_gap=settle_gap, support=support, close=closer)
+        if upright:
+            from .posture import upright as set_upright
+
+            res.rotmats[i], _ = set_upright(res.rotmats[i])
         res.rotmats[i], _ = lock(scene.body, scene.betas, res.rotmats[i], res.transl[i], scene.obj_rot,
                                  scene.obj_transl, scene.sdf, lp, lean=lean, surface_points=scene.geom.surface_points)
         plans.append(lp)

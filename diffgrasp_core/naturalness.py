@@ -5,9 +5,9 @@ z-up. Definitions:
 - reach_start_cm: when the object rests first (at least ``REST_FIRST_S`` before it needs a
   hand), the distance of the nearest hand vertex to its surface at the first frame (NaN when
   it does not rest first). A person starts from a stance and reaches: >= 10 cm.
-- reach_peak_frac: in the reach of the first hand to touch (frame 0 to its first contact), when
-  its wrist is fastest, as a share of the reach (a bell-shaped, minimum-jerk reach peaks near
-  0.5; a hand that jumps at the end peaks near 1).
+- reach_peak_frac: in the reach of the first hand to touch (from when its wrist starts moving,
+  10% of its peak speed, to its first contact), when the wrist is fastest, as a share of the
+  reach (a bell-shaped, minimum-jerk reach peaks near 0.5; a hand that jumps at the end near 1).
 - gaze_deg: median angle between the head's forward direction and the direction from the head
   to the object's centre over the frames a hand is near it (10 cm) or it moves.
 - lean_back_deg: 95th percentile, over the frames a hand holds it, of the trunk's backward lean
@@ -109,7 +109,8 @@ def naturalness_metrics(m: MotionGeometry) -> dict[str, float]:
         if rests_first and fc >= 4:
             wid = J["left_wrist"] if h == 0 else J["right_wrist"]
             v = np.linalg.norm(np.diff(jts[:fc + 1, wid], axis=0), axis=-1)
-            out["reach_peak_frac"] = float((np.argmax(v) + 0.5) / len(v))
+            s0 = int(np.argmax(v > 0.1 * v.max()))  # the reach starts when the wrist starts moving
+            out["reach_peak_frac"] = float((np.argmax(v) - s0 + 0.5) / max(len(v) - s0, 1))
 
     # gaze
     centre = m.obj_transl + m.obj_rot @ m.obj.centroid

@@ -56,7 +56,8 @@ class SamplerConfig:
     lock_support: int = 15  # frames (15 Hz) a hold may be extended where the object moves with no hand on it (0: not)
     lock_lean: bool = True  # where a held wrist is beyond the arm's reach, the torso leans towards it (grasp_lock.lean)
     lock_close: bool = True  # each held hand is closed on the object with opposition first (finger_closure.py)
-    look: bool = True  # the neck and head turn toward the object while it is reached for and handled (gaze.py)
+    look: bool = True  # the neck and head turn toward the object while it is reached for and handled (posture.py)
+    upright: bool = True  # with the lock: no backward lean of the trunk beyond 4 degrees (posture.upright)
     guide: GuidanceConfig = GuidanceConfig()
 
     def replace(self, **kw) -> "SamplerConfig":

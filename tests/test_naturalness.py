@@ -152,3 +152,46 @@ def test_posture_gate_rejects_a_backward_lean():
     assert "posture_reject" not in posture_gate(p, held)
     p[:, J["spine1"], 0] = -np.radians(15)
     assert posture_gate(p, held)["posture_reject"] == "leans back"
+
+
+def test_upright_removes_only_a_backward_lean():
+    from diffgrasp_core.posture import MAX_BACK_DEG, trunk_lean, upright
+    from diffgrasp_core.rotations import axis_angle_to_matrix
+
+    p = _standing(6)
+    p[:3, J["spine1"], 0] = -np.radians(20)  # leaning back
+    p[3:, J["spine1"], 0] = np.radians(15)  # bending forward
+    rm = axis_angle_to_matrix(torch.as_tensor(p))
+    out, n = upright(rm)
+    lean = trunk_lean(out.numpy())
+    assert n == 3 and np.allclose(lean[:3], MAX_BACK_DEG, atol=0.05)
+    assert torch.equal(out[3:], rm[3:])  # a forward bend is left alone
+    assert torch.equal(out[:, J["left_shoulder"]:], rm[:, J["left_shoulder"]:])  # only the spine joints change
+
+
+def test_look_at_turns_the_head_and_nothing_else(body):
+    from diffgrasp_core.posture import FREE_DEG, attention_weights, look_at
+    from diffgrasp_core.rotations import axis_angle_to_matrix
+
+    p = _standing(4)
+    rm = axis_angle_to_matrix(torch.as_tensor(p, dtype=torch.float32))
+    transl = torch.zeros(4, 3)
+    with torch.no_grad():
+        j0 = body(rm, torch.zeros(1, 10), transl).joints
+    target = (j0[:, J["head"]] + torch.tensor([0.15, -0.45, -0.55])).numpy()  # ahead, a little right, below
+    out = look_at(body, torch.zeros(10), rm, transl, target, np.ones(4))
+    with torch.no_grad():
+        o = body(out, torch.zeros(1, 10), transl)
+    fwd = o.transforms[:, J["head"], :3, 2].numpy()
+    d = target - o.joints[:, J["head"]].numpy()
+    ang = np.degrees(np.arccos((fwd * d).sum(-1) / np.linalg.norm(d, axis=-1)))
+    assert np.all(ang < FREE_DEG + 8)  # within the eyes' share (and the joints' range)
+    hands = [J["left_wrist"], J["right_wrist"], J["spine3"]]
+    assert torch.allclose(o.joints[:, hands], j0[:, hands], atol=1e-6)
+    changed = (out - rm).abs().sum((-1, -2)).amax(0) > 1e-6
+    assert set(np.flatnonzero(changed.numpy())) <= {J["neck"], J["head"]}
+    # attention: ramps in before the first frame that needs a hand, out after the last
+    need = np.zeros(40, bool)
+    need[15:25] = True
+    w = attention_weights(need, np.ones(40), 15.0)
+    assert w[0] == 0 and w[20] == 1 and w[-1] == 0 and 0 < w[11] < 1 and np.all(np.abs(np.diff(w)) < 0.35)

@@ -1,5 +1,12 @@
-"""The head takes part: after sampling (and the grasp lock), the neck and head turn so the face
-points at the object while a hand reaches for it or handles it.
+"""Posture after sampling: the trunk upright, and the head taking part.
+
+``upright``: where the chest leans back more than ``MAX_BACK_DEG`` (behind vertical, in the
+pelvis's forward plane), the three spine joints tilt it forward by the excess, shared equally,
+about the pelvis's left-right axis; run before the grasp lock's arm solve, so held hands still
+reach their grasps (``grasp_lock.lock_result``).
+
+``look_at`` / ``look_pass``: the neck and head turn so the face points at the object while a
+hand reaches for it or handles it.
 
 Where to look: frames where the object moves or is held in the air, or a hand is within
 ``NEAR_M`` of it, widened ``LEAD_S`` earlier (gaze leads the hand) and ``TRAIL_S`` later; the
@@ -18,6 +25,8 @@ from .body import smplx_format as fmt
 from .body.joint_range import BODY_LIMITS_DEG
 
 J = fmt.JOINT_INDEX
+MAX_BACK_DEG = 4.0
+SPINE = (J["spine1"], J["spine2"], J["spine3"])
 NEAR_M = 0.12
 LEAD_S = 0.35
 TRAIL_S = 0.3
@@ -114,3 +123,50 @@ def look_pass(scene, res, cancel=None) -> None:
         d = scene.sdf.query(torch.as_tensor(local.reshape(-1, 3), dtype=torch.float32)).numpy().reshape(-1, 2)
         weight = attention_weights(need, d.min(1), 15.0)
         res.rotmats[i] = look_at(scene.body, scene.betas, res.rotmats[i], res.transl[i], centre, weight)
+
+
+def _chain_globals(rotmats: np.ndarray, joints) -> list[np.ndarray]:
+    """World rotations (T, 3, 3) of ``joints`` along one chain from the root (rotmats local, float64)."""
+    out, G = [], rotmats[:, 0]
+    chain = []
+    j = joints[-1]
+    while j > 0:
+        chain.append(j)
+        j = fmt.PARENTS[j]
+    for j in reversed(chain):
+        G = G @ rotmats[:, j]
+        if j in joints:
+            out.append(G)
+    return out
+
+
+def trunk_lean(rotmats: np.ndarray) -> np.ndarray:
+    """(T,) degrees the chest leans back (+) or forward (-) in the pelvis's forward plane."""
+    rotmats = np.asarray(rotmats, np.float64)
+    up = _chain_globals(rotmats, [J["spine3"]])[0][:, :, 1]
+    pf = rotmats[:, 0, :, 2].copy()
+    pf[:, 2] = 0
+    pf /= np.maximum(np.linalg.norm(pf, axis=-1, keepdims=True), 1e-9)
+    return np.degrees(np.arctan2(-(up * pf).sum(-1), up[:, 2]))
+
+
+def upright(rotmats: torch.Tensor, max_back_deg: float = MAX_BACK_DEG) -> tuple[torch.Tensor, int]:
+    """rotmats (T, 55, 3, 3) local (joint 0 in the world) -> (rotmats with no backward lean beyond
+    ``max_back_deg``, the number of frames changed)."""
+    R = rotmats.double().numpy().copy()
+    excess = np.radians(np.maximum(trunk_lean(R) - max_back_deg, 0.0))
+    if not (excess > 0).any():
+        return rotmats, 0
+    pf = R[:, 0, :, 2].copy()
+    pf[:, 2] = 0
+    pf /= np.maximum(np.linalg.norm(pf, axis=-1, keepdims=True), 1e-9)
+    lateral = np.cross(np.array([0.0, 0.0, 1.0]), pf)  # about this axis a positive turn tilts the chest forward
+    step = _rodrigues(lateral, excess / len(SPINE))  # world frame
+    for j in SPINE:
+        Gp = _chain_globals(R, [fmt.PARENTS[j]])[0] if fmt.PARENTS[j] > 0 else R[:, 0]
+        R[:, j] = np.einsum("tji,tjk,tkl,tlm->tim", Gp, step, Gp, R[:, j])
+    out = rotmats.clone()
+    sel = torch.as_tensor(excess > 0)
+    for j in SPINE:  # only the frames that lean back change
+        out[sel, j] = torch.as_tensor(R[excess > 0, j], dtype=rotmats.dtype)
+    return out, int((excess > 0).sum())
