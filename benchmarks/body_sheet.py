@@ -100,7 +100,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as td:
         rows = [render_row(s, args.frames, args.res, Path(td), k) for k, s in enumerate(args.motions)]
-        write_sheet(rows, args.out)
+        write_sheet(rows, args.out, height=1.85)
     return 0
 
 

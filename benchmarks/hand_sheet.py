@@ -163,7 +163,7 @@ def write_sheet(rows: list[list[tuple[Path, str]]], out: str, height: float = 1.
                     ax.set_title(label, fontsize=5, loc="left")
     fig.tight_layout(pad=0.2)
     Path(out).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=150)
+    fig.savefig(out, dpi=150, bbox_inches="tight")
     print(f"wrote {out}")
 
 
