@@ -147,3 +147,25 @@ def test_same_hand_regrasp(body, monkeypatch):
     still = np.linalg.norm(np.diff(clip.obj_transl[lo + 2:hi - 1], axis=0), axis=1)
     assert still.max() < 1e-4  # resting on the table while nobody holds it
     assert info["sliding_mm_s"] < 1.0 and info["support"] == 1.0
+
+
+def test_reach_goes_around_a_resting_object():
+    """A wrist path straight through a box gets a via pose that clears it; a clear path none."""
+    import trimesh
+
+    from diffgrasp_core.data.synth import CLEAR_M, _clear_path
+
+    m = trimesh.creation.box((0.3, 0.3, 0.3))
+    m.apply_translation((0, 0, 0.15))
+    g = object_from_arrays(m.vertices, m.faces, "box")
+    sdf = g.sdf_grid(64)
+    P = np.eye(4)
+    A, B = np.eye(4), np.eye(4)
+    A[:3, 3], B[:3, 3] = (0.0, 0.5, 0.15), (0.0, -0.4, 0.15)  # through the box
+    finger = np.array([0.0, -0.1, 0.0])
+    V = _clear_path(A, B, P, sdf, np.array([1.0, 0.0, 0.0]), finger)
+    assert V is not None
+    q = np.stack([V[:3, 3], V[:3, 3] + finger])
+    assert sdf.query(torch.as_tensor(q, dtype=torch.float32)).numpy().min() >= CLEAR_M - 0.01
+    A[:3, 3], B[:3, 3] = (0.6, 0.5, 0.15), (0.6, -0.4, 0.15)  # beside it
+    assert _clear_path(A, B, P, sdf, np.array([1.0, 0.0, 0.0]), finger) is None

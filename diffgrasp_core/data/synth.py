@@ -25,11 +25,11 @@ from ..geometry import cached_sdf, object_from_arrays
 from ..rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from ..rotations import rotation_about as _rot
 from .clips import Clip, write_objects_json
-from .hand import RELAXED, FINGERS, HandGeometry, joint_axes, synthesize_grasp
+from .hand import RELAXED, FINGERS, HandGeometry, joint_axes, rest_frame, synthesize_grasp
 from .ik import MOUTH_HEAD, IKTargets, initial_stance, solve_ik, stance_pose
 from .objects import HELD_OUT, HOLLOW, catalogue, catalogue_mesh, grasp_mesh
 
-GENERATOR_VERSION = 4  # 2: the same-hand "regrasp" program; 3: hand-over grasps also from the sides, two-hand IK pass only for two-hand clips; 4: stances, gaze leading the hand, upright trunk and bent elbows, the rim at the lips, grasps that hold preferred
+GENERATOR_VERSION = 4  # 2: the same-hand "regrasp" program; 3: hand-over grasps also from the sides, two-hand IK pass only for two-hand clips; 4: stances, gaze leading the hand, upright trunk and bent elbows, the rim at the lips, grasps that hold preferred, reaches around the object
 STANCE_SHARES = {"sides": 0.5, "front": 0.3, "hips": 0.2}
 FPS = 15.0
 N_SUBJECTS = 10
@@ -384,8 +384,54 @@ def _refine_two_handed(body, betas, tg, res, segment, ctxs):
                      pick(res.wrist_rot_err, res2.wrist_rot_err))
 
 
+CLEAR_M = 0.09  # a reaching wrist passes no nearer the object than this (the fingers reach ~9 cm past it)
+
+
+def _clear_path(A: np.ndarray, B: np.ndarray, P_obj: np.ndarray, sdf, outward: np.ndarray,
+                finger: np.ndarray) -> np.ndarray | None:
+    """A via pose (4, 4) for a wrist going from A to B (both 4x4, world) around a resting object
+    (pose P_obj, grid ``sdf``) when the straight path, or the fingers ``finger`` (world offset
+    from the wrist to the fingertips) along it, come nearer than ``CLEAR_M``: the point of the
+    path nearest the object pushed out along ``outward`` (world, horizontal) and up until it
+    clears; None when the straight path clears."""
+    if sdf is None:
+        return None
+
+    def clearance(p):  # (N, 3) wrist points -> (N,) the nearer of the wrist and the fingertips
+        q = np.concatenate([p, p + 0.5 * finger, p + finger])
+        d = sdf.query(torch.as_tensor((q - P_obj[:3, 3]) @ P_obj[:3, :3], dtype=torch.float32)).numpy()
+        return d.reshape(3, -1).min(0)
+
+    u = np.linspace(0.0, 0.8, 9)[:, None]  # the last fifth is the final approach, meant to come near
+    pts = A[:3, 3] * (1 - u) + B[:3, 3] * u
+    d = clearance(pts)
+    if d.min() >= CLEAR_M:
+        return None
+    k = int(np.argmin(d))
+    out = outward / max(np.linalg.norm(outward), 1e-9)
+    for push in np.linspace(0.05, 0.4, 8):
+        via = pts[k] + push * out + np.array([0.0, 0.0, 0.5 * push])
+        if clearance(via[None])[0] >= CLEAR_M:
+            break
+    V = B.copy()
+    V[:3, 3] = via
+    return V
+
+
+def _turn_early(Wt: np.ndarray, times: np.ndarray, t0: float, t1: float, R0: np.ndarray, R1: np.ndarray,
+                lead: bool) -> None:
+    """In place: between t0 and t1 the wrist's rotation goes from R0 to R1 within the first 60% of
+    the time (``lead``) or the last 60% (otherwise); positions are left as they are."""
+    m = (times > t0) & (times < t1)
+    if not m.any():
+        return
+    u = (times[m] - t0) / max(t1 - t0, 1e-9)
+    w = _minjerk(u / 0.6) if lead else _minjerk((u - 0.4) / 0.6)
+    Wt[m, :3, :3] = _slerp_R(R0, R1, w)
+
+
 def hand_targets(times: np.ndarray, P: np.ndarray, grasps: dict, timing: dict, held_h: dict, wrist0: torch.Tensor,
-                 first: str, idle0: float, rng):
+                 first: str, idle0: float, rng, sdf=None):
     """IK targets of both hands over a clip: wrist positions/rotations (T, 2, 3) / (T, 2, 3, 3),
     weights (T, 2) and finger poses (T, 30, 3). A hand with a grasp rests, reaches (through a
     pre-grasp pose 8 cm back), holds the object-frame grasp on the object poses P (T, 4, 4),
@@ -423,10 +469,23 @@ def hand_targets(times: np.ndarray, P: np.ndarray, grasps: dict, timing: dict, h
         idle_h = idle0 if side == first else max(idle0, t_pre - 1.0)
         k_app = [(idle_h, rest_w), (t_pre, P[f_on] @ back @ G), (t_grasp_h, W_hold[f_on])]
         k_ret = [(t_release_h, W_hold[f_off]), (t_release_h + 0.3, P[f_off] @ back @ G), (t_release_h + retreat, rest_w)]
+        # around the object, not through it (a stance in front of the body can put it in the way)
+        fdir = 0.16 * rest_frame(side)[:, 0]  # wrist to the fingertips of an open hand, wrist frame
+        out_on = (P[f_on][:3, :3] @ (-n_obj)) * np.array([1.0, 1.0, 0.0])
+        via = _clear_path(rest_w, k_app[1][1], P[f_on], sdf, out_on, k_app[1][1][:3, :3] @ fdir)
+        if via is not None:
+            k_app.insert(1, (idle_h + 0.6 * (t_pre - idle_h), via))
+        out_off = (P[f_off][:3, :3] @ (-n_obj)) * np.array([1.0, 1.0, 0.0])
+        via = _clear_path(rest_w, k_ret[1][1], P[f_off], sdf, out_off, k_ret[1][1][:3, :3] @ fdir)
+        if via is not None:
+            k_ret.insert(2, (t_release_h + 0.3 + 0.4 * (retreat - 0.3), via))
         Wt = np.zeros((T, 4, 4))
         app = times < t_grasp_h
         ret = times > t_release_h
         Wt[app] = interpolate_keys(k_app, times[app])
+        # the hand turns to its grasp orientation early in the reach, while still clear of the
+        # object (turning on the way in sweeps the fingers through it), and back late in the retreat
+        _turn_early(Wt, times, idle_h, k_app[-2][0], rest_w[:3, :3], k_app[-2][1][:3, :3], lead=True)
         for k in range(len(ivs) - 1):  # between two grasps: back off, wait, come back
             tr, (tp2, tg2) = ivs[k][2], ivs[k + 1][:2]
             a, b = on_off[k][1], on_off[k + 1][0]
@@ -435,6 +494,7 @@ def hand_targets(times: np.ndarray, P: np.ndarray, grasps: dict, timing: dict, h
                                         (tg2, W_hold[b])], times[gap])
         Wt[hh] = W_hold[hh]
         Wt[ret] = interpolate_keys(k_ret, times[ret])
+        _turn_early(Wt, times, k_ret[-2][0], t_release_h + retreat, k_ret[1][1][:3, :3], rest_w[:3, :3], lead=False)
         wpos[:, hi] = torch.as_tensor(Wt[:, :3, 3], dtype=torch.float32)
         wrot[:, hi] = torch.as_tensor(Wt[:, :3, :3], dtype=torch.float32)
         wgt = np.ones(T)
@@ -620,7 +680,7 @@ def prepare_clip(index: int, seed: int, body: BodyModel, objects: dict, geoms: d
     held_h = {h: held_mask(times, v) for h, v in timing.items()}
     held = np.any(np.stack(list(held_h.values())), 0)
 
-    wpos, wrot, ww, hands_aa = hand_targets(times, P, grasps, timing, held_h, wrist0, first, idle0, rng)
+    wpos, wrot, ww, hands_aa = hand_targets(times, P, grasps, timing, held_h, wrist0, first, idle0, rng, sdf=sdf)
     look, look_w = gaze_targets(times, P @ _T(np.eye(3), g.centroid), timing, joints0, idle0, rng)
     mouth, mouth_w = torch.zeros(T, 3), torch.zeros(T)
     if "mouth" in extra:  # the lips meet the rim while it is there
@@ -694,6 +754,7 @@ def finish_clip(ctx: dict, res, body: BodyModel, info: dict) -> tuple[Clip | Non
 
 
 LEAN_BACK_MAX_DEG = 8.0
+PEN_MAX_MM = 10.0  # no hand vertex deeper in any frame (a reach through the object is rejected)
 JOINT_EXCESS_MAX_DEG = 5.0
 
 
@@ -728,6 +789,7 @@ def gate(body: BodyModel, V, joints, obj_rot, obj_tr, sdf, held_h, grasps) -> di
     local = lambda pts: np.einsum("tji,tkj->tki", obj_rot, pts - obj_tr[:, None])  # noqa: E731
     q = lambda p: sdf.query(torch.as_tensor(p, dtype=torch.float32)).numpy()  # noqa: E731
     contact = np.zeros((T, 2), bool)
+    deepest = 0.0
     pen = []
     slide = []
     for hi, side in enumerate(("left", "right")):
@@ -736,6 +798,7 @@ def gate(body: BodyModel, V, joints, obj_rot, obj_tr, sdf, held_h, grasps) -> di
         d = q(lv)
         contact[:, hi] = d.min(1) < 0.01
         pen.append(np.maximum(-d.min(1), 0)[d.min(1) < 0.02])
+        deepest = max(deepest, float(max(-d.min(), 0.0)))
         if side in grasps:
             both = held_h[side][1:] & held_h[side][:-1]
             touch = (d[1:] < 0.005) & (d[:-1] < 0.005) & both[:, None]
@@ -744,6 +807,7 @@ def gate(body: BodyModel, V, joints, obj_rot, obj_tr, sdf, held_h, grasps) -> di
     pen = np.concatenate(pen) if pen else np.zeros(1)
     pen = pen if len(pen) else np.zeros(1)
     res["pen_p95_mm"] = float(np.percentile(pen, 95) * 1000)
+    res["pen_max_mm"] = deepest * 1000
     res["sliding_mm_s"] = float(np.concatenate(slide).mean() * 1000 * FPS) if slide else 0.0
     # body (not hands) vs object
     others = np.setdiff1d(np.arange(V.shape[1]), body.vertex_set("hands").numpy())[::7]
@@ -760,7 +824,7 @@ def gate(body: BodyModel, V, joints, obj_rot, obj_tr, sdf, held_h, grasps) -> di
     res["floor_pen_mm"] = float(np.maximum(-V[:, :, 2].min(1), 0).max() * 1000)
     res["contact_labels"] = contact
     reasons = []
-    if res["pen_p95_mm"] > 3:
+    if res["pen_p95_mm"] > 3 or res["pen_max_mm"] > PEN_MAX_MM:
         reasons.append("hand penetration")
     if res["sliding_mm_s"] > 5:
         reasons.append("sliding")
