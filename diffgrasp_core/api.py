@@ -499,6 +499,12 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
     timings.update({f"sample_{k}": v for k, v in res.timings.items()})
     timings["sample"] = time.perf_counter() - t1
     plans = [None] * len(seeds)
+    if cfg.reach_in and baseline is None:
+        from .posture import reach_pass
+
+        t1 = time.perf_counter()
+        reach_pass(scene, res, cancel)
+        timings["reach"] = time.perf_counter() - t1
     if cfg.lock and cfg.guidance and baseline is None:
         report(0.9, "grasp lock")
         t1 = time.perf_counter()

@@ -112,17 +112,33 @@ def look_pass(scene, res, cancel=None) -> None:
     t = scene.obj_transl.double().numpy()
     need = need_hand_frames(R, t)
     centre = t + R @ np.asarray(scene.geom.centroid, float)
-    wrists = [J["left_wrist"], J["right_wrist"]]
-    rest = scene.body.rest_joints(scene.betas.reshape(1, -1).to(res.rotmats.dtype))[0]
     for i in range(res.rotmats.shape[0]):
         check_cancel(cancel)
-        with torch.no_grad():
-            jts, _ = scene.body.forward_kinematics(res.rotmats[i, :, :22], rest[None, :22].expand(scene.frames, -1, -1))
-        w = (jts[:, wrists] + res.transl[i][:, None]).double().numpy()  # (T, 2, 3)
-        local = np.einsum("tji,tkj->tki", R, w - t[:, None])
-        d = scene.sdf.query(torch.as_tensor(local.reshape(-1, 3), dtype=torch.float32)).numpy().reshape(-1, 2)
-        weight = attention_weights(need, d.min(1), 15.0)
+        weight = attention_weights(need, wrist_distance(scene, res, i), 15.0)
         res.rotmats[i] = look_at(scene.body, scene.betas, res.rotmats[i], res.transl[i], centre, weight)
+
+
+def wrist_distance(scene, res, i: int) -> np.ndarray:
+    """(T,) the nearer wrist's distance from the object's surface (grid SDF, m) of candidate i."""
+    R = scene.obj_rot.double().numpy()
+    t = scene.obj_transl.double().numpy()
+    rest = scene.body.rest_joints(scene.betas.reshape(1, -1).to(res.rotmats.dtype))[0]
+    with torch.no_grad():
+        jts, _ = scene.body.forward_kinematics(res.rotmats[i, :, :22], rest[None, :22].expand(scene.frames, -1, -1))
+    w = (jts[:, [J["left_wrist"], J["right_wrist"]]] + res.transl[i][:, None]).double().numpy()  # (T, 2, 3)
+    local = np.einsum("tji,tkj->tki", R, w - t[:, None])
+    return scene.sdf.query(torch.as_tensor(local.reshape(-1, 3), dtype=torch.float32)).numpy().reshape(-1, 2).min(1)
+
+
+def reach_pass(scene, res, cancel=None) -> None:
+    """``reach_in`` for every candidate (``sampling.SampleResult``, 15 Hz, in place)."""
+    from .guidance import check_cancel
+    from .metrics import need_hand_frames
+
+    need = need_hand_frames(scene.obj_rot.double().numpy(), scene.obj_transl.double().numpy())
+    for i in range(res.rotmats.shape[0]):
+        check_cancel(cancel)
+        res.rotmats[i], _ = reach_in(res.rotmats[i], need, wrist_distance(scene, res, i), 15.0)
 
 
 def _chain_globals(rotmats: np.ndarray, joints) -> list[np.ndarray]:
@@ -170,3 +186,64 @@ def upright(rotmats: torch.Tensor, max_back_deg: float = MAX_BACK_DEG) -> tuple[
     for j in SPINE:  # only the frames that lean back change
         out[sel, j] = torch.as_tensor(R[excess > 0, j], dtype=rotmats.dtype)
     return out, int((excess > 0).sum())
+
+
+ARM_JOINTS = tuple(J[f"{s}_{k}"] for s in ("left", "right") for k in ("collar", "shoulder", "elbow", "wrist"))
+REACH_S = 0.8  # a reach from the stance takes this long
+START_NEAR_M = 0.16  # a wrist this near the object at the first frame (fingertips ~8 cm nearer) did not reach for it
+MIN_REACH_S = 0.5  # a shorter rest before the object moves leaves no time to reach
+
+
+def reach_in(rotmats: torch.Tensor, need: np.ndarray, hand_dist: np.ndarray, fps: float) -> tuple[torch.Tensor, int]:
+    """A person starts from a stance and reaches. rotmats (T, 55, 3, 3); need (T,) frames that
+    need a hand; hand_dist (T,) the nearest hand's distance from the object (m). When a hand is
+    (its wrist) already within ``START_NEAR_M`` of the object at the first frame and the object rests for at
+    least ``MIN_REACH_S`` + 0.2 s first, the arms start in the relaxed stance
+    (``data.ik.stance_pose``) and turn (a minimum-jerk blend of each joint's rotation, over up to
+    ``REACH_S``) into the sampled arms, which they meet 0.2 s before the object moves. Returns
+    (rotmats, frames changed); nothing changes otherwise."""
+    from .data.ik import stance_pose
+    from .rotations import axis_angle_to_matrix
+
+    T = len(need)
+    if not need.any() or hand_dist[0] >= START_NEAR_M:
+        return rotmats, 0
+    end = int(np.argmax(need)) - int(round(0.2 * fps))  # the hand arrives 0.2 s before the object moves
+    if end < int(round(MIN_REACH_S * fps)):
+        return rotmats, 0
+    start = max(0, end - int(round(REACH_S * fps)))
+    stance = axis_angle_to_matrix(stance_pose("sides"))  # (21, 3, 3), joints 1..21
+    out = rotmats.clone()
+    u = np.clip((np.arange(T) - start) / max(end - start, 1), 0, 1)
+    w = torch.as_tensor(u ** 3 * (10 - 15 * u + 6 * u ** 2))
+    frames = torch.arange(0, end)
+    for j in ARM_JOINTS:
+        q0 = _quats_of(stance[j - 1].expand(len(frames), 3, 3))
+        q1 = _quats_of(rotmats[frames, j])
+        for k in range(1, len(q1)):  # one continuous sign along the clip (no flip between frames)
+            if (q1[k] * q1[k - 1]).sum() < 0:
+                q1[k] = -q1[k]
+        if (q1[-1] * q0[-1]).sum() < 0:
+            q1 = -q1
+        out[frames, j] = _slerp_rot(q0, q1, w[frames]).to(rotmats.dtype)
+    return out, int(end)
+
+
+def _quats_of(R: torch.Tensor) -> torch.Tensor:
+    from .rotations import matrix_to_quaternion
+
+    return matrix_to_quaternion(R.double())
+
+
+def _slerp_rot(q0: torch.Tensor, q1: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """(N, 4), (N, 4), (N,) -> (N, 3, 3): per-row slerp from q0 to q1 as signed."""
+    from .rotations import quaternion_to_matrix
+
+    d = (q0 * q1).sum(-1, keepdim=True).clamp(-1.0, 1.0)  # signs chosen by the caller
+    th = torch.acos(d)
+    s = torch.sin(th)
+    w = w.double()[:, None]
+    small = s < 1e-6
+    a = torch.where(small, 1 - w, torch.sin((1 - w) * th) / s.clamp_min(1e-12))
+    b = torch.where(small, w, torch.sin(w * th) / s.clamp_min(1e-12))
+    return quaternion_to_matrix(a * q0 + b * q1)

@@ -195,3 +195,29 @@ def test_look_at_turns_the_head_and_nothing_else(body):
     need[15:25] = True
     w = attention_weights(need, np.ones(40), 15.0)
     assert w[0] == 0 and w[20] == 1 and w[-1] == 0 and 0 < w[11] < 1 and np.all(np.abs(np.diff(w)) < 0.35)
+
+
+def test_reach_in_starts_from_the_stance():
+    from diffgrasp_core.data.ik import stance_pose
+    from diffgrasp_core.posture import ARM_JOINTS, reach_in
+    from diffgrasp_core.rotations import axis_angle_to_matrix
+
+    T = 40
+    p = _standing(T)
+    p[:, J["right_shoulder"]] = [0.0, 1.0, 0.4]  # the arm out at the object from the first frame
+    p[:, J["right_elbow"]] = [0.0, 0.6, 0.0]
+    rm = axis_angle_to_matrix(torch.as_tensor(p))
+    need = np.zeros(T, bool)
+    need[20:] = True  # rests 20 frames (1.3 s), then moves
+    out, n = reach_in(rm, need, np.full(T, 0.05), 15.0)
+    stance = axis_angle_to_matrix(stance_pose("sides").double())
+    assert n == 17  # arrives 0.2 s (3 frames) before the object moves
+    assert torch.allclose(out[0, J["right_shoulder"]], stance[J["right_shoulder"] - 1], atol=1e-6)
+    assert torch.allclose(out[17:], rm[17:])  # from the arrival on, the sampled motion
+    changed = (out - rm).abs().sum((-1, -2)).amax(0) > 1e-9
+    assert set(np.flatnonzero(changed.numpy())) <= set(ARM_JOINTS)
+    # far hands, or no time to reach: nothing changes
+    assert reach_in(rm, need, np.full(T, 0.3), 15.0)[1] == 0
+    short = np.zeros(T, bool)
+    short[8:] = True
+    assert reach_in(rm, short, np.full(T, 0.05), 15.0)[1] == 0
