@@ -244,8 +244,8 @@ def _cmd_evaluate(args) -> int:
                     betas=d["betas"], gender=gender, contact=np.zeros((len(frames), 2), bool), object_poses=P,
                     body_model=str(d.get("body_model", "")), seed=0)
     metrics = motion_metrics(body, m, g, every=max(1, int(round(req.fps / 15.0))))  # as generate
-    if args.json:
-        print(json.dumps(metrics, indent=1))
+    if args.json:  # strict JSON: a metric that does not apply (NaN, e.g. no rest before a reach) is null
+        print(json.dumps({k: (None if v != v else v) for k, v in metrics.items()}, indent=1))
     else:
         for k, v in metrics.items():
             print(f"{k:28s} {v:.4g}")

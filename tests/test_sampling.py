@@ -382,7 +382,8 @@ def test_cli_generate_and_evaluate(tiny_model, box, tmp_path):
         assert z["contact"].shape == (76, 2) and z["betas"].shape == (10,) and str(z["gender"]) == "neutral"
     r = _cli("evaluate", str(out), "--object", str(tmp_path / "box.obj"), "--motion", str(tmp_path / "motion.json"), "--json")
     assert r.returncode == 0, r.stderr
-    assert 0 <= json.loads(r.stdout)["support_ratio"] <= 1
+    js = json.loads(r.stdout, parse_constant=lambda c: pytest.fail(f"not strict JSON: {c}"))
+    assert 0 <= js["support_ratio"] <= 1 and "gaze_deg" in js
     # bad input: one line on stderr, exit 2, no file written
     (tmp_path / "bad.json").write_text(json.dumps({"fps": 30, "keyframes": lift_keys(30.0, 2.5)[:1]}))
     bad = tmp_path / "bad.npz"
