@@ -378,10 +378,15 @@ def _object_geometry(req: GraspRequest) -> ObjectGeometry:
     return g
 
 
+MAX_SEED = 2**63 - 1 - 64  # the candidates' seeds (seed + i, i < 64) fit a signed 64-bit integer
+
+
 def sampler_config(req: GraspRequest, model: LoadedModel | None = None) -> SamplerConfig:
     """The request's sampler: a preset, the model's measured contact threshold, the options."""
-    if req.sampler not in SAMPLERS:
+    if not isinstance(req.sampler, str) or req.sampler not in SAMPLERS:
         raise RequestError(f"unknown sampler {req.sampler!r}: use one of {', '.join(SAMPLERS)}")
+    if not isinstance(req.guidance, (bool, np.bool_)):
+        raise RequestError(f"guidance must be True or False, got {req.guidance!r}")
     cfg = SAMPLERS[req.sampler]
     kw = {}
     thr = ((model.config.get("guidance") or {}).get("contact_threshold") if model is not None else None)
@@ -397,6 +402,13 @@ def sampler_config(req: GraspRequest, model: LoadedModel | None = None) -> Sampl
         if isinstance(s, bool) or not isinstance(s, numbers.Integral) or not 1 <= int(s) <= 1000:
             raise RequestError(f"steps must be an integer in 1..1000, got {s!r}")
         kw["steps"] = int(s)
+    for k, v in kw.items():  # a value of the option's own type ("no" is not False)
+        default = getattr(cfg.guide, k[6:], None) if k.startswith("guide_") and k != "guide_at" else getattr(cfg, k, None)
+        if isinstance(default, bool) and not isinstance(v, (bool, np.bool_)):
+            raise RequestError(f"option {k} must be True or False, got {v!r}")
+        if isinstance(default, numbers.Real) and not isinstance(default, bool) and (
+                isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Real)):
+            raise RequestError(f"option {k} must be a number, got {v!r}")
     kw["guidance"] = bool(req.guidance) and kw.get("guidance", True)
     try:
         return cfg.replace(**kw)
@@ -424,6 +436,8 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
     report(0.0, "preparing")
     if isinstance(req.samples, bool) or not isinstance(req.samples, numbers.Integral) or not 1 <= req.samples <= 64:
         raise RequestError(f"samples must be an integer in 1..64, got {req.samples!r}")
+    if isinstance(req.seed, bool) or not isinstance(req.seed, numbers.Integral) or not 0 <= req.seed <= MAX_SEED:
+        raise RequestError(f"seed must be an integer in 0..{MAX_SEED}, got {req.seed!r}")
     sampler_config(req)  # option errors before any work
     hand = _hand(req.hand)
     frames, R, t = object_track(req)

@@ -173,6 +173,16 @@ BAD = [
     (dict(options={"steps": 5000}), "steps must be an integer in 1..1000"),
     (dict(steps=5000), "steps must be an integer in 1..1000"),
     (dict(options=["steps", 10]), "options must be a dict"),
+    (dict(seed=2**64), "seed must be an integer"),
+    (dict(seed=1.5), "seed must be an integer"),
+    (dict(seed="0"), "seed must be an integer"),
+    (dict(seed=-1), "seed must be an integer"),
+    (dict(guidance="no"), "guidance must be True or False"),
+    (dict(sampler=["fast"]), "unknown sampler"),
+    (dict(options={"lock": "no"}), "option lock must be True or False"),
+    (dict(options={"look": 0}), "option look must be True or False"),
+    (dict(options={"guide_contact_threshold": "0.1"}), "option guide_contact_threshold must be a number"),
+    (dict(options={"overlap": True}), "option overlap must be a number"),
 ]
 
 
