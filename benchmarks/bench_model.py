@@ -1,4 +1,4 @@
-"""Model-side costs on this machine: parameter counts, denoiser forward (batch 1/16, fp32/bf16),
+"""Model-side costs on the machine it runs on: parameter counts, denoiser forward (batch 1/16, fp32/bf16),
 training steps (batch 32/64, both presets, real losses on fixture data), BPS and SDF for a
 30-frame clip with a 10k-vertex object, SDF grid precompute.
 Usage: .venv/bin/python benchmarks/bench_model.py [--quick]"""

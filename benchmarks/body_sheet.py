@@ -46,7 +46,7 @@ def render_row(spec: str, frames_n: int, res: int, tmp: Path, k: int) -> list[tu
 
     from diffgrasp_core.api import get_body, motion_geometry
     from diffgrasp_core.body import smplx_format as fmt
-    from diffgrasp_core.naturalness import _angle, global_rotations
+    from diffgrasp_core.naturalness import _angle, global_rotations, trunk_lean
 
     poses, trans, betas, P, g, label = _load(spec)
     body = get_body(None, "neutral")
@@ -55,11 +55,10 @@ def render_row(spec: str, frames_n: int, res: int, tmp: Path, k: int) -> list[tu
     mg = motion_geometry(body, poses[pick], trans[pick], betas, g, P[pick, :3, :3], P[pick, :3, 3])
     G = global_rotations(poses[pick])
     J = fmt.JOINT_INDEX
-    up = G[:, J["spine3"], :, 1]
-    pf = G[:, 0, :, 2].copy()
+    lean = trunk_lean(G)
+    pf = G[:, 0, :, 2].copy()  # the pelvis's forward, for the camera
     pf[:, 2] = 0
     pf /= np.linalg.norm(pf, axis=-1, keepdims=True)
-    lean = np.degrees(np.arctan2(-(up * pf).sum(-1), up[:, 2]))
     centre = P[pick, :3, 3] + np.einsum("tij,j->ti", P[pick, :3, :3], g.centroid)
     gaze = _angle(G[:, J["head"], :, 2], centre - mg.joints[:, J["head"]])
     sc, cam = _scene(res)

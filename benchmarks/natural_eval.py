@@ -85,9 +85,11 @@ def main(argv=None) -> int:
         g = load_object(idx.object_path(c.object_id), name=c.object_id)
         sdf = cached_sdf(g)
         rows = []
+        truth = geometry_of(body, c.poses, c.transl, c.betas, g, c.obj_rot, c.obj_transl, sdf)
         if (args.split, c.clip_id, "truth") not in have:
-            rows.append({"setting": "truth", "program": str(c.extra.get("program", "")),
-                         **score(c.poses, c.transl, c.betas, g, sdf, c)})
+            row = plausibility_metrics(truth)
+            row.update(naturalness_metrics(truth))
+            rows.append({"setting": "truth", "program": str(c.extra.get("program", "")), **row})
         if not args.truth_only and (args.split, c.clip_id, args.setting) not in have:
             f = motions / f"{args.split}_{c.clip_id}_{args.setting}.npz"
             dt = float("nan")
@@ -105,7 +107,6 @@ def main(argv=None) -> int:
                 dt = time.perf_counter() - t0
                 mo.save(f)
                 poses, trans, betas = mo.poses.reshape(-1, 55, 3), mo.trans, mo.betas
-            truth = geometry_of(body, c.poses, c.transl, c.betas, g, c.obj_rot, c.obj_transl, sdf)
             rows.append({"setting": args.setting, "program": str(c.extra.get("program", "")), "seconds": dt,
                          **score(poses, trans, betas, g, sdf, c, truth)})
         with out.open("a") as fh:

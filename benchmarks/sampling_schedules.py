@@ -52,21 +52,21 @@ VARIANTS = {
     "default + hand shape held (1)": dict(options={"guide_gs_fingers": 1.0}),
     "default + hand shape held (10)": dict(options={"guide_gs_fingers": 10.0}),
     "default + arm + hand shape held (10)": dict(options={"guide_gs_fingers": 10.0, "guide_ho_arm": True}),
-    # session 6: the grasp lock (on by default) now removes what guidance left; fewer iterations?
+    # the grasp lock (on by default) removes what guidance leaves: are fewer iterations enough?
     "fast, 20 iterations": dict(options={"guide_gs_iters": 20, "guide_ho_iters": 20, "guide_feet_iters": 20}),
     "fast, 10 iterations": dict(options={"guide_gs_iters": 10, "guide_ho_iters": 10, "guide_feet_iters": 10}),
     "fast, smooth 100": dict(options={"guide_smooth_weight": 100.0}),
     "fast, 15 iterations, smooth 100": dict(options={"guide_gs_iters": 15, "guide_ho_iters": 15, "guide_feet_iters": 15,
                                                      "guide_smooth_weight": 100.0}),
     "fast, 30 steps": dict(options={"steps": 30}),
-    "fast, 30 iterations (session 5 default)": dict(options={"guide_gs_iters": 30, "guide_ho_iters": 30,
+    "fast, 30 iterations (the earlier default)": dict(options={"guide_gs_iters": 30, "guide_ho_iters": 30,
                                                              "guide_feet_iters": 30}),
-    "fast, 30 iterations, lock without settling or support (session 5)": dict(options={
+    "fast, 30 iterations, lock without settling or support": dict(options={
         "guide_gs_iters": 30, "guide_ho_iters": 30, "guide_feet_iters": 30, "lock_settle": None, "lock_support": 0}),
     "fast, lock without settling or support": dict(options={"lock_settle": None, "lock_support": 0}),
     "fast, lock without settling": dict(options={"lock_settle": None}),
     "fast, lock without support": dict(options={"lock_support": 0}),
-    "fast, lock without leaning (session 6)": dict(options={"lock_lean": False}),
+    "fast, lock without leaning": dict(options={"lock_lean": False}),
     "fast, G_HO contact plan 7 cm": dict(options={"guide_contact_threshold": 0.07}),
     "fast, G_HO contact plan 5 cm": dict(options={"guide_contact_threshold": 0.05}),
     "fast, no cross-fade (all overlap imposed)": dict(options={"blend_frames": 0}),

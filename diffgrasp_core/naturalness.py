@@ -42,15 +42,29 @@ PLANT_M = 0.01
 
 
 def global_rotations(poses: np.ndarray) -> np.ndarray:
-    """(T, 55, 3) local axis-angle -> (T, 55, 3, 3) world rotations of every joint."""
+    """(T, J, 3) local axis-angle or (T, J, 3, 3) local rotations -> (T, J, 3, 3) world rotations."""
     from scipy.spatial.transform import Rotation
 
+    poses = np.asarray(poses, np.float64)
     T = len(poses)
-    local = Rotation.from_rotvec(np.asarray(poses, np.float64).reshape(-1, 3)).as_matrix().reshape(T, -1, 3, 3)
+    if poses.shape[-2:] == (3, 3):
+        local = poses
+    else:
+        local = Rotation.from_rotvec(poses.reshape(-1, 3)).as_matrix().reshape(T, -1, 3, 3)
     glob = np.empty_like(local)
     for j, p in enumerate(fmt.PARENTS[:local.shape[1]]):
         glob[:, j] = local[:, j] if p < 0 else glob[:, p] @ local[:, j]
     return glob
+
+
+def trunk_lean(glob: np.ndarray) -> np.ndarray:
+    """(T,) degrees the chest leans back (+) or forward (-): its up axis against vertical, in the
+    pelvis's forward plane; glob (T, >= 10, 3, 3) world rotations (``global_rotations``)."""
+    up = glob[:, J["spine3"], :, 1]
+    pf = glob[:, 0, :, 2].copy()
+    pf[:, 2] = 0
+    pf /= np.maximum(np.linalg.norm(pf, axis=-1, keepdims=True), 1e-9)
+    return np.degrees(np.arctan2(-(up * pf).sum(-1), up[:, 2]))
 
 
 def mouth_points(joints: np.ndarray, glob: np.ndarray) -> np.ndarray:
@@ -121,11 +135,7 @@ def naturalness_metrics(m: MotionGeometry) -> dict[str, float]:
     out["gaze_deg"] = float(np.median(ang[attend])) if attend.any() else float("nan")
 
     # trunk lean while holding
-    up = glob[:, J["spine3"], :, 1]
-    pf = glob[:, 0, :, 2].copy()
-    pf[:, 2] = 0
-    pf /= np.maximum(np.linalg.norm(pf, axis=-1, keepdims=True), 1e-9)
-    lean = np.degrees(np.arctan2(-(up * pf).sum(-1), up[:, 2]))
+    lean = trunk_lean(glob)
     holding = contact.any(1) & need
     out["lean_back_deg"] = float(np.percentile(lean[holding], 95)) if holding.any() else float("nan")
 

@@ -141,36 +141,13 @@ def reach_pass(scene, res, cancel=None) -> None:
         res.rotmats[i], _ = reach_in(res.rotmats[i], need, wrist_distance(scene, res, i), 15.0)
 
 
-def _chain_globals(rotmats: np.ndarray, joints) -> list[np.ndarray]:
-    """World rotations (T, 3, 3) of ``joints`` along one chain from the root (rotmats local, float64)."""
-    out, G = [], rotmats[:, 0]
-    chain = []
-    j = joints[-1]
-    while j > 0:
-        chain.append(j)
-        j = fmt.PARENTS[j]
-    for j in reversed(chain):
-        G = G @ rotmats[:, j]
-        if j in joints:
-            out.append(G)
-    return out
-
-
-def trunk_lean(rotmats: np.ndarray) -> np.ndarray:
-    """(T,) degrees the chest leans back (+) or forward (-) in the pelvis's forward plane."""
-    rotmats = np.asarray(rotmats, np.float64)
-    up = _chain_globals(rotmats, [J["spine3"]])[0][:, :, 1]
-    pf = rotmats[:, 0, :, 2].copy()
-    pf[:, 2] = 0
-    pf /= np.maximum(np.linalg.norm(pf, axis=-1, keepdims=True), 1e-9)
-    return np.degrees(np.arctan2(-(up * pf).sum(-1), up[:, 2]))
-
-
 def upright(rotmats: torch.Tensor, max_back_deg: float = MAX_BACK_DEG) -> tuple[torch.Tensor, int]:
     """rotmats (T, 55, 3, 3) local (joint 0 in the world) -> (rotmats with no backward lean beyond
     ``max_back_deg``, the number of frames changed)."""
+    from .naturalness import global_rotations, trunk_lean
+
     R = rotmats.double().numpy().copy()
-    excess = np.radians(np.maximum(trunk_lean(R) - max_back_deg, 0.0))
+    excess = np.radians(np.maximum(trunk_lean(global_rotations(R[:, :22])) - max_back_deg, 0.0))
     if not (excess > 0).any():
         return rotmats, 0
     pf = R[:, 0, :, 2].copy()
@@ -178,8 +155,8 @@ def upright(rotmats: torch.Tensor, max_back_deg: float = MAX_BACK_DEG) -> tuple[
     pf /= np.maximum(np.linalg.norm(pf, axis=-1, keepdims=True), 1e-9)
     lateral = np.cross(np.array([0.0, 0.0, 1.0]), pf)  # about this axis a positive turn tilts the chest forward
     step = _rodrigues(lateral, excess / len(SPINE))  # world frame
-    for j in SPINE:
-        Gp = _chain_globals(R, [fmt.PARENTS[j]])[0] if fmt.PARENTS[j] > 0 else R[:, 0]
+    for j in SPINE:  # each joint's parent as already tilted by the joints below it
+        Gp = global_rotations(R[:, :j + 1])[:, fmt.PARENTS[j]]
         R[:, j] = np.einsum("tji,tjk,tkl,tlm->tim", Gp, step, Gp, R[:, j])
     out = rotmats.clone()
     sel = torch.as_tensor(excess > 0)

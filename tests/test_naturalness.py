@@ -155,7 +155,8 @@ def test_posture_gate_rejects_a_backward_lean():
 
 
 def test_upright_removes_only_a_backward_lean():
-    from diffgrasp_core.posture import MAX_BACK_DEG, trunk_lean, upright
+    from diffgrasp_core.naturalness import global_rotations, trunk_lean
+    from diffgrasp_core.posture import MAX_BACK_DEG, upright
     from diffgrasp_core.rotations import axis_angle_to_matrix
 
     p = _standing(6)
@@ -163,7 +164,7 @@ def test_upright_removes_only_a_backward_lean():
     p[3:, J["spine1"], 0] = np.radians(15)  # bending forward
     rm = axis_angle_to_matrix(torch.as_tensor(p))
     out, n = upright(rm)
-    lean = trunk_lean(out.numpy())
+    lean = trunk_lean(global_rotations(out.numpy()))
     assert n == 3 and np.allclose(lean[:3], MAX_BACK_DEG, atol=0.05)
     assert torch.equal(out[3:], rm[3:])  # a forward bend is left alone
     assert torch.equal(out[:, J["left_shoulder"]:], rm[:, J["left_shoulder"]:])  # only the spine joints change

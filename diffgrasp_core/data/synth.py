@@ -762,13 +762,9 @@ def posture_gate(poses: np.ndarray, held: np.ndarray) -> dict:
     """The trunk's backward lean while holding (95th percentile, degrees) and the body joints'
     largest excess over their range (``body.joint_range``; wrists reported, not gated)."""
     from ..body.joint_range import body_excess
-    from ..naturalness import global_rotations
+    from ..naturalness import global_rotations, trunk_lean
 
-    G = global_rotations(poses[:, :22])
-    up, pf = G[:, J["spine3"], :, 1], G[:, 0, :, 2].copy()
-    pf[:, 2] = 0
-    pf /= np.maximum(np.linalg.norm(pf, axis=-1, keepdims=True), 1e-9)
-    lean = np.degrees(np.arctan2(-(up * pf).sum(-1), up[:, 2]))
+    lean = trunk_lean(global_rotations(poses[:, :22]))
     ex = body_excess(poses)
     res = {"lean_back_deg": float(np.percentile(lean[held], 95)) if held.any() else 0.0,
            "joint_excess_deg": float(ex[:, :-2].max()), "wrist_out_of_range_pct": float((ex[:, -2:] > 0).mean() * 100)}
