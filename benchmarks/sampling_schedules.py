@@ -1,6 +1,6 @@
 """Measure guidance schedules and samplers on held-out clips (unseen objects) with a trained model.
 
-  python benchmarks/sampling_schedules.py --data /work/data/synth_v2 --model runs/small_v2 --clips 8
+  python benchmarks/sampling_schedules.py --data data/synth_v4 --model models/diffgrasp_small --clips 8
 
 Each variant generates every clip (true start and betas pinned), and reports the paper's metrics
 against the ground truth, the plausibility metrics and the time. Also measures long-clip seams:

@@ -15,7 +15,6 @@ import json
 import math
 import numbers
 import os
-import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -28,6 +27,7 @@ from .body.model import BodyModel, BodyModelError, load_body_model
 from .checkpoint import CheckpointError, LoadedModel, load_model
 from .geometry import GeometryError, ObjectGeometry, SDFGrid, cached_sdf, load_object, object_from_arrays
 from .data.clips import _slerp
+from .files import input_problem, npz_bytes, write_atomic
 from .guidance import check_cancel
 from .metrics import HELD_RATIO_OK, moving_frames
 from .representation import CanonicalFrame, GENDER_INDEX
@@ -82,6 +82,7 @@ class GraspRequest:
     method: str = "diffgrasp"  # or a baseline: omomo, omomo-v2, omomo-v3 (``model`` = its folder)
     hand: str = "auto"  # "left" or "right": the body stands so that hand is the nearer one, candidates
     # holding with it rank first; "auto": the model chooses (from where the object moves)
+    max_duration: float | None = None  # s: longer motions are refused (None: MAX_DURATION)
 
 
 @dataclass
@@ -112,33 +113,15 @@ class GraspMotion:
                 "metrics_json": np.array(json.dumps(self.metrics))}
 
     def save(self, path: str | Path) -> Path:
-        """Write the .npz atomically (a temporary file renamed on success)."""
-        p = Path(path)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(suffix=".npz", dir=p.parent, prefix=f".{p.stem}.")
-        os.close(fd)
-        try:
-            np.savez(tmp, **self.arrays())
-            os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600 would hide the result from other accounts
-            os.replace(tmp, p)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-        return p
-
-
-def _umask() -> int:
-    """The process' umask without changing it (os.umask sets it, racing other threads)."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("Umask:"):
-                return int(line.split()[1], 8)
-    except (OSError, ValueError, IndexError):
-        pass
-    return 0o022
+        """Write the .npz atomically (a temporary file renamed on success; on failure the path
+        is left as it was and the error names it)."""
+        return write_atomic(path, npz_bytes(self.arrays()))
 
 
 def load_motion_npz(path: str | Path) -> dict:
+    problem = input_problem(path)
+    if problem:
+        raise RequestError(f"motion file {path} {problem}")
     try:
         with np.load(path, allow_pickle=False) as z:
             d = {k: z[k] for k in z.files}
@@ -154,11 +137,16 @@ def load_motion_npz(path: str | Path) -> dict:
 def read_motion_json(path: str | Path) -> dict:
     """MOTION.json -> {"fps", "matrices" or "keyframes"} (validated later)."""
     p = Path(path)
+    problem = input_problem(p)
+    if problem:
+        raise RequestError(f"motion file {p} {problem}")
     try:
-        d = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise RequestError(f"motion file {p} does not exist") from None
-    except (OSError, ValueError) as e:
+        text = p.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise RequestError(f"motion file {p} cannot be read ({getattr(e, 'strerror', None) or e})") from e
+    try:
+        d = json.loads(text)
+    except ValueError as e:
         raise RequestError(f"{p}: not valid JSON ({e})") from e
     if not isinstance(d, dict) or "fps" not in d or not ({"keyframes", "matrices"} & set(d)):
         raise RequestError(f"{p}: expected {{\"fps\": F, \"keyframes\": [...]}} or {{\"fps\": F, \"matrices\": [...]}}")
@@ -203,6 +191,9 @@ def object_track(req: GraspRequest) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     fps = req.fps.item() if isinstance(req.fps, np.ndarray) and req.fps.ndim == 0 else req.fps  # e.g. an .npz field
     if isinstance(fps, bool) or not isinstance(fps, numbers.Real) or not math.isfinite(fps) or fps <= 0:
         raise RequestError(f"fps must be a positive number, got {fps!r}")
+    if fps > MAX_FPS:
+        raise RequestError(f"fps {fps:g} is more than {MAX_FPS:g}: resample the motion to a usual rate (24-120 fps; "
+                           "the network runs at 15 Hz and the result is interpolated to the motion's frames)")
     if (req.matrices is None) == (req.keyframes is None):
         raise RequestError("give the object's motion as either matrices or keyframes (exactly one)")
     if req.matrices is not None:
@@ -229,8 +220,11 @@ def object_track(req: GraspRequest) -> tuple[np.ndarray, np.ndarray, np.ndarray]
         frames = req.first_frame + np.arange(len(M))
         return frames, R, t
     keys = req.keyframes
-    if not isinstance(keys, (list, tuple)) or len(keys) < 2:
-        raise RequestError(f"need at least two keyframes, got {0 if not isinstance(keys, (list, tuple)) else len(keys)}")
+    if not isinstance(keys, (list, tuple)):
+        raise RequestError(f'keyframes must be a list of {{"frame", "location", "rotation_quaternion"}} dicts, '
+                           f"got {type(keys).__name__}")
+    if len(keys) < 2:
+        raise RequestError(f"need at least two keyframes, got {len(keys)}")
     fr, loc, quat = [], [], []
     for i, k in enumerate(keys):
         if not isinstance(k, dict) or not {"frame", "location", "rotation_quaternion"} <= set(k):
@@ -255,6 +249,22 @@ def object_track(req: GraspRequest) -> tuple[np.ndarray, np.ndarray, np.ndarray]
                            "the motion needs at least two")
     R, t = interpolate_poses(Rk, np.array(loc), fr, frames.astype(np.float64))
     return frames, R, t
+
+
+def lowest_point(g: ObjectGeometry, R: np.ndarray, t: np.ndarray) -> tuple[float, int]:
+    """The lowest world z the object reaches over the poses, and the first frame index there
+    (from the convex hull of its surface points, frames in chunks)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    pts = g.surface_points
+    try:
+        pts = pts[ConvexHull(pts).vertices]
+    except (QhullError, ValueError):  # flat or degenerate: all points
+        pass
+    zs = np.concatenate([np.einsum("tj,nj->tn", R[s:s + 4096, 2], pts).min(1) + t[s:s + 4096, 2]
+                         for s in range(0, len(R), 4096)])
+    i = int(np.argmin(zs))
+    return float(zs[i]), i
 
 
 def _moving_mask(R: np.ndarray, t: np.ndarray, tol_m: float = 1e-3, tol_rad: float = 0.01) -> np.ndarray:
@@ -378,7 +388,74 @@ def _object_geometry(req: GraspRequest) -> ObjectGeometry:
     return g
 
 
+MAX_BETA = 5.0  # shape coefficients are in standard deviations of the body's shape space
+MAX_FPS = 1000.0  # beyond this a motion is refused (resample it): the network runs at 15 Hz
+MIN_DURATION = 0.5  # s: shorter motions leave no time to reach and hold
+MAX_DURATION = 900.0  # s: longer motions are refused unless the request raises its max_duration
+MAX_FRAMES = 100_000  # output frames: more are refused (a lower rate, or a shorter clip)
+OUT_CHUNK = 4096  # output frames converted at once
+SECONDS_PER_CLIP_SECOND = 0.65  # compute per second of motion, one candidate, fast sampler, 2-core CPU
+BODY_THROUGH_MM = 30.0  # a result whose object passes deeper than this through the body is warned about
+FLOOR_TOL = 0.03  # m: the object may dip this far below the floor (z = 0) before it is refused
 MAX_SEED = 2**63 - 1 - 64  # the candidates' seeds (seed + i, i < 64) fit a signed 64-bit integer
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, numbers.Integral) and not isinstance(v, (bool, np.bool_))
+
+
+def _is_path(v) -> bool:
+    return isinstance(v, (str, os.PathLike))
+
+
+def _numbers(v, what: str, n: int | None = None) -> np.ndarray:
+    """A flat array of finite numbers (a list, tuple or array; not a string, not a lone number)."""
+    if isinstance(v, (str, bytes, dict)) or np.ndim(v) == 0:
+        raise RequestError(f"{what} must be a list of numbers, got {type(v).__name__} {v!r:.40}")
+    a = _finite(v, what).reshape(-1)
+    if n is not None and len(a) != n:
+        raise RequestError(f"{what} needs {n} numbers, got {len(a)}")
+    return a
+
+
+def check_fields(req: GraspRequest) -> None:
+    """Each field of the request of its type (the message names the field, what it must be and
+    what it got); the values themselves are checked where they are used."""
+    def bad(field_, must):
+        v = getattr(req, field_)
+        raise RequestError(f"{field_} must be {must}, got {type(v).__name__} {v!r:.60}")
+
+    if not _is_int(req.samples) or not 1 <= req.samples <= 64:
+        bad("samples", "an integer in 1..64")
+    if not _is_int(req.seed) or not 0 <= req.seed <= MAX_SEED:
+        bad("seed", f"an integer in 0..{MAX_SEED}")
+    if not _is_int(req.first_frame):
+        bad("first_frame", "a whole frame number")
+    if req.steps is not None and not _is_int(req.steps):
+        bad("steps", "an integer in 1..1000 (or None: the sampler's own)")
+    for name in ("gender", "sampler", "name", "method", "hand"):
+        if not isinstance(getattr(req, name), str):
+            bad(name, "a string")
+    for name in ("mesh_path", "body_model", "model"):
+        if getattr(req, name) is not None and not _is_path(getattr(req, name)):
+            bad(name, "a path (a string) or None")
+    if req.mesh is not None and not isinstance(req.mesh, ObjectGeometry):
+        bad("mesh", "an ObjectGeometry (or give mesh_path, or vertices and faces)")
+    if req.keyframes is not None and not isinstance(req.keyframes, (list, tuple)):
+        bad("keyframes", 'a list of {"frame", "location", "rotation_quaternion"} dicts')
+    if req.options is not None and not isinstance(req.options, dict):
+        bad("options", "a dict of sampler settings")
+    if req.betas is not None and not (isinstance(req.betas, (list, tuple)) or isinstance(req.betas, np.ndarray)):
+        bad("betas", "a list of up to 10 numbers")
+    if req.start is not None:
+        _numbers(req.start, "start (x, y, heading radians from +x)", 3)
+    if req.max_duration is not None and (isinstance(req.max_duration, (bool, np.bool_))
+                                         or not isinstance(req.max_duration, numbers.Real) or not req.max_duration > 0):
+        bad("max_duration", "a positive number of seconds (or None)")
+    if req.faces is not None:
+        f = np.asarray(req.faces) if not isinstance(req.faces, (str, bytes)) else None
+        if f is None or f.dtype.kind not in "iuf" or (f.dtype.kind == "f" and not np.all(np.isfinite(f) & (f == np.round(f)))):
+            bad("faces", "whole vertex indices (F, 3)")
 
 
 def sampler_config(req: GraspRequest, model: LoadedModel | None = None) -> SamplerConfig:
@@ -425,53 +502,77 @@ def generate(req: GraspRequest, progress=None, cancel: threading.Event | None = 
         return _generate(req, progress, cancel)
 
 
-def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None = None) -> GraspMotion:
-    t_start = time.perf_counter()
-    timings: dict = {}
+@dataclass
+class Prepared:
+    """A validated request, before any model is loaded: the object's track at the request's
+    frames and at 15 Hz, its geometry (about a recentred origin where needed), the body's shape,
+    the placement and the warnings so far."""
+    frames: np.ndarray  # (T,) request frame numbers
+    R: np.ndarray  # (T, 3, 3) object rotations at the request's frames
+    t: np.ndarray  # (T, 3)
+    times: np.ndarray  # (T,) seconds from the first frame
+    t15: np.ndarray  # (L,) the sampler's times
+    R15: np.ndarray  # (L, 3, 3)
+    tr15: np.ndarray  # (L, 3)
+    geom: ObjectGeometry
+    origin_shift: np.ndarray | None
+    betas: np.ndarray  # (10,)
+    gender: str
+    hand: str
+    placement: tuple  # (x, y, heading)
+    warnings: list
 
-    def report(frac, stage):
-        if progress is not None:
-            progress(float(frac), stage)
 
-    report(0.0, "preparing")
-    if isinstance(req.samples, bool) or not isinstance(req.samples, numbers.Integral) or not 1 <= req.samples <= 64:
-        raise RequestError(f"samples must be an integer in 1..64, got {req.samples!r}")
-    if isinstance(req.seed, bool) or not isinstance(req.seed, numbers.Integral) or not 0 <= req.seed <= MAX_SEED:
-        raise RequestError(f"seed must be an integer in 0..{MAX_SEED}, got {req.seed!r}")
+def prepare(req: GraspRequest) -> Prepared:
+    """Every check of the request that needs no model (RequestError, one line, on the first
+    problem), and what follows from it: tracks, geometry, shape, placement."""
+    check_fields(req)
     sampler_config(req)  # option errors before any work
     hand = _hand(req.hand)
-    frames, R, t = object_track(req)
-    g, R, t, origin_shift = _recentred(_object_geometry(req), R, t)
-    moving = _moving_mask(R, t)
-    if not moving.any():
-        raise RequestError("the object never moves in this clip: there is nothing to grasp "
-                           "(animate it, e.g. lift it, over the frame range)")
-    gender = str(req.gender).lower()
+    from .baselines import METHODS
+
+    if req.method != "diffgrasp" and req.method not in METHODS:
+        raise RequestError(f"unknown method {req.method!r}: use diffgrasp or one of {', '.join(METHODS)}")
+    gender = req.gender.lower()
     if gender not in GENDER_INDEX:
         raise RequestError(f"unknown gender {req.gender!r}: use neutral, male or female")
     betas = np.zeros(10, np.float32)
     b = _finite(req.betas, "betas").reshape(-1) if req.betas is not None and len(req.betas) else np.zeros(0)
     if len(b) > 10:
         raise RequestError(f"at most 10 betas, got {len(b)}")
+    if len(b) and np.abs(b).max() > MAX_BETA:
+        i = int(np.argmax(np.abs(b)))
+        raise RequestError(f"betas[{i}] = {b[i]:g} is outside the body's shape range (-{MAX_BETA:g}..{MAX_BETA:g} "
+                           "standard deviations; -3..3 covers almost every adult)")
     betas[: len(b)] = b
-    from .baselines import METHODS
-
-    if req.method != "diffgrasp" and req.method not in METHODS:
-        raise RequestError(f"unknown method {req.method!r}: use diffgrasp or one of {', '.join(METHODS)}")
-    baseline = get_baseline(req.model, req.method) if req.method != "diffgrasp" else None
-    model = get_model(req.model) if baseline is None else next(iter(baseline.values()))
-    cfg = sampler_config(req, model)
-    body = get_body(req.body_model, gender)
-    warnings = []
-    trained_genders = model.config.get("genders", ["neutral"])
-    ident_gender = gender if gender in trained_genders else "neutral"
-    if ident_gender != gender and baseline is None:
-        warnings.append(f"the model was trained on {', '.join(trained_genders)} bodies only: its identity input "
-                        f"is set to neutral (the {gender} body is still used for skinning and guidance)")
-    check_cancel(cancel)
-    # 15 Hz
+    frames, R, t = object_track(req)
     times = (frames - frames[0]) / req.fps
     duration = float(times[-1])
+    if duration < MIN_DURATION:
+        raise RequestError(f"the motion lasts {duration:.3g} s ({len(frames)} frames at {req.fps:g} fps), less than "
+                           f"{MIN_DURATION:g} s: too short to reach for and hold an object (is the fps right?)")
+    limit = MAX_DURATION if req.max_duration is None else req.max_duration
+    if duration > limit:
+        est = duration * SECONDS_PER_CLIP_SECOND * req.samples / 60
+        raise RequestError(f"the motion lasts {duration / 60:.1f} min, more than the limit of {limit / 60:g} min (it "
+                           f"would take about {est:.0f} min on a 2-core CPU): split it, or raise the limit "
+                           "(max_duration / --max-duration, seconds)")
+    if len(frames) > MAX_FRAMES:
+        raise RequestError(f"the motion has {len(frames):,} frames, more than {MAX_FRAMES:,}: give it at a lower rate "
+                           f"({req.fps:g} fps now; the network runs at 15 Hz), or split the clip")
+    g, R, t, origin_shift = _recentred(_object_geometry(req), R, t)
+    if not _moving_mask(R, t).any():
+        raise RequestError("the object never moves in this clip: there is nothing to grasp "
+                           "(animate it, e.g. lift it, over the frame range)")
+    low, low_frame = lowest_point(g, R, t)
+    if low < -FLOOR_TOL:
+        raise RequestError(f"the object goes {-low * 100:.1f} cm below the floor (z = 0) at frame {frames[low_frame]}: "
+                           "the body stands on z = 0, so move the object's path up (or the scene so its floor is at 0)")
+    warnings = []
+    if g.simplified_from:
+        warnings.append(f"the mesh has {g.simplified_from:,} triangles: a copy simplified to {len(g.faces):,} is used "
+                        "for its distance field and the metrics (the object itself is unchanged)")
+    # 15 Hz
     L = int(math.floor(duration * FPS + 1e-6)) + 1
     t15 = np.arange(L) / FPS
     if t15[-1] < duration - 1e-6:
@@ -479,10 +580,7 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
     R15, tr15 = interpolate_poses(R, t, times, t15)
     centroid = g.centroid
     if req.start is not None:
-        st = _finite(req.start, "start").reshape(-1)
-        if st.shape != (3,):
-            raise RequestError("start needs three numbers: x, y, heading (radians from +x)")
-        x, y, heading = (float(v) for v in st)
+        x, y, heading = (float(v) for v in _numbers(req.start, "start (x, y, heading radians from +x)", 3))
     else:
         x, y, heading = choose_placement(R15, tr15, centroid,
                                          lateral={"auto": 0.0, "left": HAND_SIDE, "right": -HAND_SIDE}[hand])
@@ -497,10 +595,38 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
                 "or split the clip")
         raise RequestError(f"the object moves {far:.2f} m from the body's start (pelvis at {x:.2f}, {y:.2f}), farther "
                            f"than any reach (~{REACH:g} m): {hint}")
+    return Prepared(frames, R, t, times, t15, R15, tr15, g, origin_shift, betas, gender, hand, (x, y, heading),
+                    warnings)
+
+
+def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None = None) -> GraspMotion:
+    t_start = time.perf_counter()
+    timings: dict = {}
+
+    def report(frac, stage):
+        if progress is not None:
+            progress(float(frac), stage)
+
+    report(0.0, "preparing")
+    p = prepare(req)
+    frames, R, t, times, t15, R15, tr15 = p.frames, p.R, p.t, p.times, p.t15, p.R15, p.tr15
+    g, origin_shift, betas, gender, hand = p.geom, p.origin_shift, p.betas, p.gender, p.hand
+    x, y, heading = p.placement
+    warnings = list(p.warnings)
+    baseline = get_baseline(req.model, req.method) if req.method != "diffgrasp" else None
+    model = get_model(req.model) if baseline is None else next(iter(baseline.values()))
+    cfg = sampler_config(req, model)
+    body = get_body(req.body_model, gender)
+    trained_genders = model.config.get("genders", ["neutral"])
+    ident_gender = gender if gender in trained_genders else "neutral"
+    if ident_gender != gender and baseline is None:
+        warnings.append(f"the model was trained on {', '.join(trained_genders)} bodies only: its identity input "
+                        f"is set to neutral (the {gender} body is still used for skinning and guidance)")
+    check_cancel(cancel)
     timings["prepare"] = time.perf_counter() - t_start
     t1 = time.perf_counter()
     report(0.02, "object distance field")
-    sdf = cached_sdf(g)
+    sdf = cached_sdf(g, cancel=lambda: check_cancel(cancel))
     timings["sdf"] = time.perf_counter() - t1
     scene = Scene(geom=g, sdf=sdf, obj_rot=torch.as_tensor(R15, dtype=torch.float32),
                   obj_transl=torch.as_tensor(tr15, dtype=torch.float32), body=body,
@@ -516,6 +642,7 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
     if cfg.reach_in and baseline is None:
         from .posture import reach_pass
 
+        report(0.9, "reach in")
         t1 = time.perf_counter()
         reach_pass(scene, res, cancel)
         timings["reach"] = time.perf_counter() - t1
@@ -528,26 +655,27 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
     if cfg.look and baseline is None:
         from .posture import look_pass
 
+        report(0.9, "gaze")
         t1 = time.perf_counter()
         look_pass(scene, res, cancel)
         timings["look"] = time.perf_counter() - t1
     report(0.9, "ranking")
     t1 = time.perf_counter()
-    scores = quick_scores(scene, res)
+    scores = quick_scores(scene, res, cancel)
     order, missed = rank_candidates(scores, hand)
     timings["rank"] = time.perf_counter() - t1
     motions = []
     for rank, i in enumerate(order):
         check_cancel(cancel)
         m = _to_request_frames(res, i, scene, t15, times, frames, req.fps, R, t, betas, gender, body, plans[i],
-                               lean=cfg.lock_lean)
+                               lean=cfg.lock_lean, cancel=cancel)
         m.seed, m.score = seeds[i], scores[i]
         m.warnings = list(warnings) + m.warnings
         motions.append(m)
     report(0.93, "metrics")
     t1 = time.perf_counter()
     best = motions[0]
-    best.metrics = motion_metrics(body, best, g, sdf, every=max(1, int(round(req.fps / FPS))))
+    best.metrics = motion_metrics(body, best, g, sdf, every=max(1, int(round(req.fps / FPS))), cancel=cancel)
     timings["metrics"] = time.perf_counter() - t1
     if missed:
         how = (f"the start is pinned, so the body is not moved: pin it with the object on the body's {hand} "
@@ -565,6 +693,11 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
     if sup < 0.9:
         best.warnings.append(f"no hand holds the object in {100 * (1 - sup):.0f}% of the frames where it moves or is "
                              "lifted: try another seed, or more candidates (samples; the best-ranked is returned)")
+    through = best.metrics.get("body_object_penetration_max_mm", 0.0)
+    if through > BODY_THROUGH_MM:
+        best.warnings.append(f"the object passes up to {through:.0f} mm through the body (not the hands): its path "
+                             "goes where the body stands or the object is too large to hold clear of it; move the "
+                             "path away from the body, or pin a start (start / --start) farther from it")
     if origin_shift is not None:  # back to the user's own object frame
         for m in motions:
             m.object_poses = m.object_poses.copy()
@@ -590,7 +723,7 @@ def _recentred(g: ObjectGeometry, R: np.ndarray, t: np.ndarray):
         return g, R, t, None
     c0 = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
     g2 = dataclasses.replace(g, vertices=g.vertices - c0, surface_points=g.surface_points - c0,
-                             centroid=g.centroid - c0, _tree=None, _sdf=None)
+                             centroid=g.centroid - c0, _tree=None, _sdf=None, _aabb=None)
     return g2, R, t + R @ c0, c0
 
 
@@ -626,18 +759,22 @@ def rank_candidates(scores: list[dict], hand: str = "auto") -> tuple[list[int], 
 
 
 def _to_request_frames(res, i, scene, t15, times, frames, fps, R, t, betas, gender, body, plan=None,
-                       lean: bool = True) -> GraspMotion:
+                       lean: bool = True, cancel: threading.Event | None = None) -> GraspMotion:
     """Candidate i at 15 Hz -> the request's frames (positions linearly, rotations slerp); with
     a grasp-lock plan, the held hands are locked again at the request's own frames (exact there)."""
     rm = res.rotmats[i].numpy().astype(np.float64)  # (L, 55, 3, 3)
     tr = res.transl[i].numpy().astype(np.float64)
-    Rm, trm = interpolate_poses(rm, tr, t15, times)
+    Rm = np.empty((len(times), *rm.shape[1:]))
+    trm = np.empty((len(times), 3))
+    for s in range(0, len(times), OUT_CHUNK):  # in parts: the temporaries stay small for dense motions
+        check_cancel(cancel)
+        Rm[s:s + OUT_CHUNK], trm[s:s + OUT_CHUNK] = interpolate_poses(rm, tr, t15, times[s:s + OUT_CHUNK])
     notes = []
     if plan is not None:
         lp_req = plan.at(t15, times)
         Rm_t, rep = grasp_lock.lock(body, torch.as_tensor(betas), torch.as_tensor(Rm), torch.as_tensor(trm),
                                     torch.as_tensor(R), torch.as_tensor(t), scene.sdf, lp_req, lean=lean,
-                                    surface_points=scene.geom.surface_points)
+                                    surface_points=scene.geom.surface_points, cancel=cancel)
         Rm = Rm_t.numpy()
         # only where the object moves does a loose hand show (the approach to a resting object may
         # be let go of without harm)
@@ -649,7 +786,8 @@ def _to_request_frames(res, i, scene, t15, times, frames, fps, R, t, betas, gend
                 notes.append(f"the {name} hand cannot reach where the object goes in {n} of the {held} frames it holds "
                              "the moving object, and follows it loosely there: a start closer to the object's path "
                              "may help")
-    poses = matrix_to_axis_angle(torch.as_tensor(Rm)).numpy().reshape(len(times), -1)
+    poses = np.concatenate([matrix_to_axis_angle(torch.as_tensor(Rm[s:s + OUT_CHUNK])).numpy().reshape(-1, 165)
+                            for s in range(0, len(times), OUT_CHUNK)])
     # contact per frame from the 15 Hz result (hand within 1 cm of the surface), nearest frame
     ids = {h: body.vertex_set(n) for h, n in ((0, "left_hand"), (1, "right_hand"))}
     with torch.no_grad():
@@ -668,41 +806,58 @@ def _to_request_frames(res, i, scene, t15, times, frames, fps, R, t, betas, gend
 
 
 def motion_geometry(body: BodyModel, poses: np.ndarray, trans: np.ndarray, betas: np.ndarray, geom: ObjectGeometry,
-                    obj_rot: np.ndarray, obj_transl: np.ndarray, grid: SDFGrid | None = None, fps: float = 15.0):
-    """poses (T, 55, 3) axis-angle, trans (T, 3) -> the metrics' MotionGeometry (full mesh,
-    skinned in chunks of 64 frames)."""
+                    obj_rot: np.ndarray, obj_transl: np.ndarray, grid: SDFGrid | None = None, fps: float = 15.0,
+                    cancel: threading.Event | None = None, body_every: int | None = None):
+    """poses (T, 55, 3) axis-angle, trans (T, 3) -> the metrics' MotionGeometry, skinned in
+    chunks of 64 frames (``cancel`` checked before each). The full mesh; or, with
+    ``body_every``, only the hands and every ``body_every``-th other vertex (the hands first,
+    then those: memory a fraction of the full mesh's, for long motions), the lowest vertex per
+    frame kept for the floor."""
     from .metrics import MotionGeometry
     from .rotations import axis_angle_to_matrix
 
-    V, J = [], []
+    hands = (body.vertex_set("left_hand").numpy(), body.vertex_set("right_hand").numpy())
+    keep = None
+    if body_every is not None:
+        rest = np.setdiff1d(np.arange(body.num_vertices), np.concatenate(hands))[::body_every]
+        keep = torch.as_tensor(np.concatenate([*hands, rest]))
+    V, J, low = [], [], []
     b = torch.as_tensor(betas, dtype=torch.float32)[None]
     with torch.no_grad():
         for s in range(0, len(poses), 64):
+            check_cancel(cancel)
             out = body(axis_angle_to_matrix(torch.as_tensor(poses[s:s + 64], dtype=torch.float32)), b,
                        torch.as_tensor(trans[s:s + 64], dtype=torch.float32), vertices="all")
-            V.append(out.vertices.numpy())
+            v = out.vertices.numpy()
+            low.append(v[:, :, 2].min(1))
+            V.append(v if keep is None else v[:, keep.numpy()])
             J.append(out.joints.numpy())
-    hands = (body.vertex_set("left_hand").numpy(), body.vertex_set("right_hand").numpy())
+    if keep is not None:
+        nl = len(hands[0])
+        hands = (np.arange(nl), np.arange(nl, nl + len(hands[1])))
     from .body.hand_parts import hand_parts
 
     m = MotionGeometry(np.concatenate(J), np.concatenate(V), hands, geom, np.asarray(obj_rot), np.asarray(obj_transl),
-                       fps=fps, hand_parts=hand_parts(body), poses=np.asarray(poses).reshape(len(poses), -1, 3))
+                       fps=fps, hand_parts=hand_parts(body), poses=np.asarray(poses).reshape(len(poses), -1, 3),
+                       floor_z=np.concatenate(low))
     m.grid = grid
     return m
 
 
 def motion_metrics(body: BodyModel, m: GraspMotion, geom: ObjectGeometry, sdf: SDFGrid | None = None,
-                   every: int = 1) -> dict:
+                   every: int = 1, cancel: threading.Event | None = None) -> dict:
     """Plausibility and naturalness metrics of a motion (every ``every``-th frame), exact SDF near
-    the object."""
+    the object; ``cancel`` is checked between the stages."""
     from .metrics import plausibility_metrics
     from .naturalness import naturalness_metrics
 
     sl = slice(None, None, every)
     P = m.object_poses[sl]
     mg = motion_geometry(body, m.poses[sl].reshape(-1, 55, 3), m.trans[sl], m.betas, geom, P[:, :3, :3], P[:, :3, 3],
-                         sdf, fps=m.fps / every)
-    rest = np.setdiff1d(np.arange(body.num_vertices), np.concatenate(mg.hand_ids))
-    out = plausibility_metrics(mg, body_ids_no_hands=rest[::8])
+                         sdf, fps=m.fps / every, cancel=cancel, body_every=8)
+    mg.cancel = None if cancel is None else (lambda: check_cancel(cancel))
+    nh = sum(len(h) for h in mg.hand_ids)
+    out = plausibility_metrics(mg, body_ids_no_hands=np.arange(nh, mg.vertices.shape[1]))
+    check_cancel(cancel)
     out.update(naturalness_metrics(mg))
     return out

@@ -71,14 +71,15 @@ def load_model(folder: str | Path, device: str | torch.device = "cpu") -> Loaded
         st = load_file(str(f / "stats.safetensors"))
     except (SafetensorError, OSError) as e:
         raise CheckpointError(f"{f}: weights could not be read ({e})") from e
-    net = DiffGraspNet(cfg)
-    want = net.state_dict()
+    with torch.device("meta"):  # shapes first, nothing allocated: a config that does not fit its weights
+        want = DiffGraspNet(cfg).state_dict()  # is refused before a network of its size is built
     missing = sorted(set(want) - set(sd))
     unexpected = sorted(set(sd) - set(want))
     wrong = [f"{k} {tuple(sd[k].shape)} vs {tuple(want[k].shape)}" for k in want if k in sd and sd[k].shape != want[k].shape]
     if missing or unexpected or wrong:
         raise CheckpointError(f"{f / 'model.safetensors'} does not match its config: missing {missing[:4]}, "
                               f"unexpected {unexpected[:4]}, wrong shapes {wrong[:4]}")
+    net = DiffGraspNet(cfg)
     net.load_state_dict({k: v.to(want[k].dtype) for k, v in sd.items()})
     try:
         stats = NormStats.from_state_dict(st)

@@ -181,6 +181,7 @@ def _request_from_args(args):
         sampler=getattr(args, "sampler", "fast"), steps=getattr(args, "steps", None),
         guidance=not getattr(args, "no_guidance", False), samples=getattr(args, "samples", 1),
         seed=getattr(args, "seed", 0), method=getattr(args, "method", "diffgrasp"), hand=getattr(args, "hand", "auto"),
+        max_duration=getattr(args, "max_duration", None),
         options={**({"lock": False} if getattr(args, "no_lock", False) else {}),
                  **({"lock_close": False} if getattr(args, "no_close", False) else {}),
                  **({"look": False} if getattr(args, "no_look", False) else {})})
@@ -189,14 +190,11 @@ def _request_from_args(args):
 def _check_writable(out: Path) -> None:
     """Refuse an output path that cannot be written, before minutes of work are spent."""
     from .api import RequestError
+    from .files import output_problem
 
-    if out.is_dir():
-        raise RequestError(f"--out {out} is a folder: give a file name ending in .npz")
-    parent = out.parent
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
-    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
-        raise RequestError(f"cannot write {out}: {parent} is not a writable folder")
+    problem = output_problem(out)
+    if problem:
+        raise RequestError(f"--out {out} {problem}")
 
 
 def _cmd_generate(args) -> int:
@@ -351,6 +349,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="leave the head as sampled (by default the neck and head turn toward the object while a "
                          "hand reaches for it or handles it)")
     ge.add_argument("--samples", type=int, default=1, help="candidates, ranked by plausibility (best -> OUT.npz)")
+    ge.add_argument("--max-duration", type=float, default=None, metavar="SECONDS",
+                    help="refuse motions longer than this (default 900 s: a 15-minute clip takes about 10 minutes "
+                         "per candidate on a 2-core CPU)")
     ge.add_argument("--hand", type=str.lower, choices=["auto", "left", "right"], default="auto",
                     help="the hand to grasp with: the body stands with the object on that side and candidates "
                          "holding with it rank first (default auto: the model chooses)")
@@ -401,8 +402,8 @@ def main(argv: list[str] | None = None) -> int:
     except (BodyModelError, CheckpointError, DataError, GeometryError, RequestError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    except Cancelled:
-        print("cancelled", file=sys.stderr)
+    except (Cancelled, KeyboardInterrupt):  # Esc in Blender, Ctrl-C here: nothing is written
+        print("\ncancelled" + (": nothing was written" if args.func is _cmd_generate else ""), file=sys.stderr)
         return 130
     except OSError as e:  # a file that cannot be read or written: say which, no traceback
         print(f"error: {e.strerror or e}{f': {e.filename}' if e.filename else ''}", file=sys.stderr)

@@ -14,6 +14,8 @@ import numpy as np
 import torch
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf", ".off")
+MAX_FACES = 200_000  # denser meshes are simplified (``simplify``) for the distance field and metrics
+SDF_CHUNK = 16384  # points per native distance call (``ObjectGeometry.exact_sdf``)
 
 
 class GeometryError(ValueError):
@@ -67,8 +69,10 @@ class ObjectGeometry:
     faces: np.ndarray  # (F, 3) int64
     surface_points: np.ndarray  # (S, 3) float64
     centroid: np.ndarray  # (3,)
+    simplified_from: int = 0  # the triangle count of the mesh given, when it was simplified (MAX_FACES)
     _tree: object = field(default=None, repr=False)
     _sdf: SDFGrid | None = field(default=None, repr=False)
+    _aabb: object = field(default=None, repr=False)
 
     @property
     def extent(self) -> float:
@@ -83,38 +87,54 @@ class ObjectGeometry:
             self._tree = cKDTree(self.surface_points, leafsize=64)
         return self._tree
 
-    def exact_sdf(self, points: np.ndarray, sign: np.ndarray | None = None) -> np.ndarray:
+    def exact_sdf(self, points: np.ndarray, sign: np.ndarray | None = None, cancel=None,
+                  chunk: int = SDF_CHUNK) -> np.ndarray:
         """(N, 3) object-frame points -> (N,) exact signed distance (negative inside): the
         distance to the nearest triangle, the sign from the generalised winding number, which is
         right for open and non-manifold meshes too (inside = |winding number| > 0.5, so also with
         inverted normals). ``sign``
         (N,) of -1 / +1 where the sign is already known for certain (0: unknown) skips the
-        winding number there (its cost is most of this function's)."""
+        winding number there (its cost is most of this function's). Computed in chunks of
+        ``chunk`` points (native calls hold Python's lock: other threads, a UI among them, run
+        between chunks), calling ``cancel()`` (raises to stop) before each."""
         import igl
 
         P = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         if len(P) == 0:
             return np.zeros(0)
-        d, *_ = igl.signed_distance(P, self.vertices, self.faces, sign_type=igl.SIGNED_DISTANCE_TYPE_UNSIGNED)
-        d = np.abs(d)
+        if self._aabb is None:
+            tree = igl.AABB()
+            tree.init(self.vertices, self.faces)
+            self._aabb = tree
+        d = np.empty(len(P))
+        for s in range(0, len(P), chunk):
+            if cancel is not None:
+                cancel()
+            d[s:s + chunk] = np.sqrt(self._aabb.squared_distance(self.vertices, self.faces, P[s:s + chunk])[0])
         if sign is None:
             sign = np.zeros(len(P))
         sign = np.asarray(sign, dtype=np.float64).reshape(-1).copy()
-        unknown = sign == 0
-        if unknown.any():
-            w = igl.fast_winding_number(self.vertices, self.faces, np.ascontiguousarray(P[unknown]))
-            sign[unknown] = np.where(np.abs(w) > 0.5, -1.0, 1.0)  # |w|: inside also with inverted normals
+        unknown = np.flatnonzero(sign == 0)
+        # the winding number's tree is rebuilt per call: chunks of at least a few times the faces
+        wchunk = max(chunk, 4 * len(self.faces))
+        for s in range(0, len(unknown), wchunk):
+            if cancel is not None:
+                cancel()
+            idx = unknown[s:s + wchunk]
+            w = igl.fast_winding_number(self.vertices, self.faces, np.ascontiguousarray(P[idx]))
+            sign[idx] = np.where(np.abs(w) > 0.5, -1.0, 1.0)  # |w|: inside also with inverted normals
         return sign * d
 
-    def sdf_grid(self, resolution: int = 64, padding: float = 0.05) -> SDFGrid:
-        """The SDF on a grid over the bounding box grown by ``padding`` (cached per object)."""
+    def sdf_grid(self, resolution: int = 64, padding: float = 0.05, cancel=None) -> SDFGrid:
+        """The SDF on a grid over the bounding box grown by ``padding`` (cached per object);
+        ``cancel`` as in ``exact_sdf``."""
         if self._sdf is None or self._sdf.values.shape[0] != resolution:
             lo = self.vertices.min(0) - padding
             hi = self.vertices.max(0) + padding
             axes = [np.linspace(lo[i], hi[i], resolution) for i in range(3)]
             z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
             pts = np.stack([x, y, z], -1).reshape(-1, 3)
-            vals = self.exact_sdf(pts).reshape(resolution, resolution, resolution)
+            vals = self.exact_sdf(pts, cancel=cancel).reshape(resolution, resolution, resolution)
             self._sdf = SDFGrid(torch.as_tensor(vals, dtype=torch.float32), torch.as_tensor(lo, dtype=torch.float32),
                                 torch.as_tensor(hi, dtype=torch.float32))
         return self._sdf
@@ -129,12 +149,12 @@ def default_cache_dir() -> Path:
 
 
 def cached_sdf(geom: "ObjectGeometry", resolution: int = 64, cache_dir: str | Path | None = None,
-               file: str | Path | None = None) -> SDFGrid:
+               file: str | Path | None = None, cancel=None) -> SDFGrid:
     """The object's SDF grid, computed once: kept in memory (keyed by the mesh's bytes) and on
     disk, at ``file`` if given (the generator keeps its grids next to its meshes) or in
     ``cache_dir`` (default :func:`default_cache_dir`). Files are written atomically, so processes
     sharing a cache never read half a file; a read-only cache is only slower."""
-    # "abs-winding": grids made since the sign counts |winding number| (inverted normals), session 10
+    # "abs-winding": the sign counts |winding number| (right with inverted normals too)
     key = hashlib.sha1(geom.vertices.tobytes() + geom.faces.tobytes() + str(resolution).encode()
                        + b"abs-winding").hexdigest()[:20]
     if key in _SDF_MEMORY:
@@ -146,7 +166,7 @@ def cached_sdf(geom: "ObjectGeometry", resolution: int = 64, cache_dir: str | Pa
         if grid.values.shape[0] != resolution:
             raise ValueError("another resolution")
     except (OSError, ValueError, KeyError, EOFError):  # absent, partly written or stale
-        grid = geom.sdf_grid(resolution)
+        grid = geom.sdf_grid(resolution, cancel=cancel)
         try:
             f.parent.mkdir(parents=True, exist_ok=True)
             tmp = f.with_name(f".{f.stem}.{os.getpid()}.tmp.npz")
@@ -176,6 +196,10 @@ def object_from_arrays(vertices, faces, name: str = "object", n_surface: int = 4
         remap = np.full(len(v), -1, np.int64)
         remap[used] = np.arange(len(used))
         v, f = v[used], remap[f]
+    simplified_from = 0
+    if len(f) > MAX_FACES:
+        simplified_from = len(f)
+        v, f = simplify(v, f, MAX_FACES)
     mesh = trimesh.Trimesh(v, f, process=False)
     area = float(mesh.area)
     if area <= 1e-10:
@@ -188,7 +212,37 @@ def object_from_arrays(vertices, faces, name: str = "object", n_surface: int = 4
     pts, fid = trimesh.sample.sample_surface(mesh, n_surface, seed=seed)
     tri_c = mesh.triangles_center
     centroid = (tri_c * mesh.area_faces[:, None]).sum(0) / area
-    return ObjectGeometry(name=name, vertices=v, faces=f, surface_points=np.asarray(pts, dtype=np.float64), centroid=centroid)
+    return ObjectGeometry(name=name, vertices=v, faces=f, surface_points=np.asarray(pts, dtype=np.float64),
+                          centroid=centroid, simplified_from=simplified_from)
+
+
+def simplify(v: np.ndarray, f: np.ndarray, max_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """A mesh with at most ``max_faces`` triangles by vertex clustering: vertices merged per cell
+    of a regular grid (the cell grown until the faces fit), each cluster at its mean, triangles
+    that collapse dropped. Keeps the shape to about a cell (a 10 cm object with a million
+    triangles: cells under a millimetre)."""
+    lo = v.min(0)
+    ext = float(np.ptp(v, axis=0).max())
+    cells = 512
+    while True:
+        cell = ext / cells
+        q = np.floor((v - lo) / cell).astype(np.int64)
+        key = (q[:, 0] * (cells + 1) + q[:, 1]) * (cells + 1) + q[:, 2]
+        uniq, inv = np.unique(key, return_inverse=True)
+        f2 = inv[f]
+        keep = (f2[:, 0] != f2[:, 1]) & (f2[:, 1] != f2[:, 2]) & (f2[:, 0] != f2[:, 2])
+        f2 = f2[keep]
+        f2 = np.unique(np.sort(f2, axis=1), axis=0, return_index=True)[1]
+        f2 = inv[f][keep][np.sort(f2)]
+        if len(f2) <= max_faces or cells <= 16:
+            break
+        cells = int(cells / 1.4)
+    n = len(uniq)
+    v2 = np.stack([np.bincount(inv, weights=v[:, i], minlength=n) for i in range(3)], 1) / np.bincount(inv, minlength=n)[:, None]
+    used = np.unique(f2)
+    remap = np.full(n, -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return v2[used], remap[f2]
 
 
 def load_object(path: str | Path, name: str | None = None, scale: float = 1.0, n_surface: int = 4000) -> ObjectGeometry:
@@ -196,9 +250,12 @@ def load_object(path: str | Path, name: str | None = None, scale: float = 1.0, n
     Multi-part scenes are merged into one rigid object."""
     import trimesh
 
+    from .files import input_problem
+
     p = Path(path)
-    if not p.is_file():
-        raise GeometryError(f"object mesh {p} does not exist")
+    problem = input_problem(p)
+    if problem:
+        raise GeometryError(f"object mesh {p} {problem}")
     if p.suffix.lower() not in MESH_SUFFIXES:
         raise GeometryError(f"{p}: unsupported mesh format {p.suffix!r}; use one of {', '.join(MESH_SUFFIXES)}")
     try:

@@ -1,7 +1,7 @@
 """Grasp lock: a held hand moves rigidly with the object (no in-grasp sliding).
 
 The network and guidance leave a held hand drifting over the object's surface from frame to
-frame (docs/SAMPLING.md: 70-150 mm/s of in-grasp sliding against ~0 in the training data).
+frame (docs/EVALUATION.md: 70-150 mm/s of in-grasp sliding against ~0 in the training data).
 This stage, run on the sampled motion (our addition; the paper's release has none, so the
 paper-faithful sampler skips it):
 
@@ -51,6 +51,10 @@ J = fmt.JOINT_INDEX
 CHAINS = {0: (J["left_collar"], J["left_shoulder"], J["left_elbow"], fmt.LEFT_WRIST),
           1: (J["right_collar"], J["right_shoulder"], J["right_elbow"], fmt.RIGHT_WRIST)}
 FINGERS = {0: list(fmt.LEFT_HAND_JOINTS), 1: list(fmt.RIGHT_HAND_JOINTS)}
+
+
+LOCK_CHUNK = 300  # frames the lock solves at once (``lock``)
+LOCK_MARGIN = 30  # frames of context either side of a part
 
 
 def segments(near: np.ndarray, gap: int = 2, min_len: int = 3) -> list[tuple[int, int]]:
@@ -154,6 +158,11 @@ class LockPlan:
         prev = np.clip(near - 1, 0, len(src_t) - 1)
         near = np.where(np.abs(src_t[prev] - dst_t) < np.abs(src_t[near] - dst_t), prev, near)
         return LockPlan(w, self.rel_rot[near], self.rel_pos[near], self.fingers[near], {}, op)
+
+    def part(self, a: int, b: int) -> "LockPlan":
+        """Frames a..b-1 of the plan (segments are not kept)."""
+        return LockPlan(self.weight[a:b], self.rel_rot[a:b], self.rel_pos[a:b], self.fingers[a:b], {},
+                        None if self.opening is None else self.opening[a:b])
 
 
 def opening_weights(T: int, segs: dict, ramp: int, shape_frames: int) -> np.ndarray:
@@ -702,11 +711,52 @@ def shift_hands(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, tra
 
 def lock(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
          obj_transl: torch.Tensor, sdf, lp: LockPlan, lean: bool = True, unsink_passes: int = 3,
-         surface_points: np.ndarray | None = None) -> tuple[torch.Tensor, dict]:
+         surface_points: np.ndarray | None = None, cancel=None, chunk: int = LOCK_CHUNK) -> tuple[torch.Tensor, dict]:
+    """``lock_part`` over the motion in parts of ``chunk`` frames (each with LOCK_MARGIN frames of
+    context either side, which covers every temporal filter of the lock), so memory stays bounded
+    and ``cancel`` is honoured between parts; the resting surface is judged over the whole motion."""
+    T = rotmats.shape[0]
+    if T <= chunk + LOCK_MARGIN:
+        return lock_part(body, betas, rotmats, transl, obj_rot, obj_transl, sdf, lp, lean, unsink_passes,
+                         surface_points)
+    planes = None
+    if surface_points is not None:
+        from .resting_surface import resting_planes
+
+        planes = resting_planes(obj_rot.double().numpy(), obj_transl.double().numpy(), np.asarray(surface_points))
+    out = rotmats.clone()
+    report: dict = {}
+    for s in range(0, T, chunk):
+        check_cancel(cancel)
+        e = min(T, s + chunk)
+        a, b = max(0, s - LOCK_MARGIN), min(T, e + LOCK_MARGIN)
+        part = None if planes is None else (planes[0][a:b], planes[1][a:b])
+        rm, rep = lock_part(body, betas, rotmats[a:b], transl[a:b], obj_rot[a:b], obj_transl[a:b], sdf, lp.part(a, b),
+                            lean, unsink_passes, surface_points, planes=part)
+        out[s:e] = rm[s - a:e - a].to(out.dtype)
+        rep["released"] = rep["released"][s - a:e - a]
+        for k, v in rep.items():
+            if k not in report:
+                report[k] = v
+            elif k == "released":
+                report[k] = np.concatenate([report[k], v])
+            elif k == "residual_m":
+                report[k] = [max(x, y) for x, y in zip(report[k], v)]
+            elif isinstance(v, list):
+                report[k] = [x + y for x, y in zip(report[k], v)]
+            else:
+                report[k] = report[k] + v
+    return out, report
+
+
+def lock_part(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
+              obj_transl: torch.Tensor, sdf, lp: LockPlan, lean: bool = True, unsink_passes: int = 3,
+              surface_points: np.ndarray | None = None, planes: tuple | None = None) -> tuple[torch.Tensor, dict]:
     """``apply`` the plan (``lean``: the torso may lean to reach), then ``unsink`` the frames it does
     not hold - again while a hand still sinks deeper than its tolerance (each pass is one
     first-order step out along the SDF's normal; at most ``unsink_passes``); with the object's
-    ``surface_points``, last lift hands out of the surface it rests on (``resting_surface``)."""
+    ``surface_points``, last lift hands out of the surface it rests on (``resting_surface``;
+    ``planes``: its ``resting_planes`` for these frames, when judged over a longer motion)."""
     rm, rep = apply(body, betas, rotmats, transl, obj_rot, obj_transl, lp, lean_torso=lean)
     w = rep.pop("weight")
     moved = [0, 0]
@@ -719,7 +769,8 @@ def lock(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
     if surface_points is not None:
         from .resting_surface import lift_above
 
-        rm, rep3 = lift_above(body, betas, rm, transl, obj_rot, obj_transl, sdf, np.asarray(surface_points), w)
+        rm, rep3 = lift_above(body, betas, rm, transl, obj_rot, obj_transl, sdf, np.asarray(surface_points), w,
+                              planes=planes)
         lifted = rep3["lifted_frames"]
     return rm, {**rep, "unsunk_frames": moved, "lifted_frames": lifted}
 
@@ -746,6 +797,7 @@ def lock_result(scene, res, cancel=None, settle_gap: float | None = 0.001, suppo
 
             res.rotmats[i], _ = set_upright(res.rotmats[i])
         res.rotmats[i], _ = lock(scene.body, scene.betas, res.rotmats[i], res.transl[i], scene.obj_rot,
-                                 scene.obj_transl, scene.sdf, lp, lean=lean, surface_points=scene.geom.surface_points)
+                                 scene.obj_transl, scene.sdf, lp, lean=lean, surface_points=scene.geom.surface_points,
+                                 cancel=cancel)
         plans.append(lp)
     return plans

@@ -9,8 +9,8 @@ Definitions (our reading of the paper where it is terse):
 - foot_sliding (cm per frame): horizontal motion of the ankle and foot (toe) joints between
   frames while they are near the floor (ankles below 8 cm, toes below 4 cm), weighted by
   (2 - 2^(h / H)), summed and divided by all frames, averaged over the four joints (OMOMO's
-  definition; before session 10 one 5 cm threshold, under which a standing ankle, 7.7 cm up on
-  the free body, never counted).
+  definition; one 5 cm threshold for all four would never count a standing ankle, 7.7 cm up on
+  the free body).
 - collision_pct / collision_depth (cm): share of (frame, hand vertex) pairs inside the object
   deeper than 5 mm, and the mean depth of those (0 if none; over several clips pooled over the
   colliding pairs, not a mean of per-clip means). The paper's "inside and the
@@ -58,12 +58,14 @@ class MotionGeometry:
     grid: object = None  # optional SDFGrid: exact distances are computed only where it reads < 3 cm
     hand_parts: tuple | None = None  # (left, right) part labels of hand_ids' vertices (body.hand_parts)
     poses: np.ndarray | None = None  # (T, 55, 3) axis-angle joint rotations (for the joint-range checks)
+    cancel: object = None  # called (raises to stop) between chunks of exact distances
+    floor_z: np.ndarray | None = None  # (T,) the lowest vertex's height, where ``vertices`` is not the whole mesh
 
     def sdf(self, local: np.ndarray) -> np.ndarray:
         """Signed distance of object-frame points (N, 3): exact (libigl) near the surface; where
         an SDF grid is attached and reads over 3 cm, its value (only thresholds <= 2 cm are used)."""
         if self.grid is None:
-            return self.obj.exact_sdf(local)
+            return self.obj.exact_sdf(local, cancel=self.cancel)
         import torch
 
         d = self.grid.query(torch.as_tensor(local, dtype=torch.float32)).numpy().astype(np.float64)
@@ -72,7 +74,7 @@ class MotionGeometry:
             sure = 1.5 * self.grid.cell_diagonal  # beyond this the grid's sign is the true one
             dn = d[near]
             sign = np.where(dn > sure, 1.0, np.where(dn < -sure, -1.0, 0.0))
-            d[near] = self.obj.exact_sdf(local[near], sign=sign)
+            d[near] = self.obj.exact_sdf(local[near], sign=sign, cancel=self.cancel)
         return d
 
     def to_object(self, pts: np.ndarray) -> np.ndarray:
@@ -177,12 +179,14 @@ def plausibility_metrics(m: MotionGeometry, body_ids_no_hands: np.ndarray | None
             disp = np.linalg.norm(local[1:] - local[:-1], axis=-1)[both]
             slides.append(disp)
     sliding = float(np.concatenate(slides).mean() * 1000 * m.fps) if slides else 0.0
-    floor = float(np.maximum(-m.vertices[:, :, 2].min(1), 0).mean() * 1000)
-    body_pen = 0.0
+    low = m.vertices[:, :, 2].min(1) if m.floor_z is None else m.floor_z
+    floor = float(np.maximum(-low, 0).mean() * 1000)
+    body_pen = body_pen_max = 0.0
     if body_ids_no_hands is not None and len(body_ids_no_hands):
         local = m.to_object(m.vertices[:, body_ids_no_hands])
         d = m.sdf(local.reshape(-1, 3)).reshape(local.shape[:2])
-        body_pen = float(np.maximum(-d.min(1), 0).mean() * 1000)
+        depth = np.maximum(-d.min(1), 0)
+        body_pen, body_pen_max = float(depth.mean() * 1000), float(depth.max() * 1000)
     jerk = 0.0
     if T >= 4:
         j3 = np.diff(m.joints, n=3, axis=0) * m.fps**3
@@ -195,6 +199,7 @@ def plausibility_metrics(m: MotionGeometry, body_ids_no_hands: np.ndarray | None
         "foot_skating": foot_sliding(m.joints),
         "floor_penetration_mm": floor,
         "body_object_penetration_mm": body_pen,
+        "body_object_penetration_max_mm": body_pen_max,
         "jerk": jerk,
     }
     if m.hand_parts is not None:

@@ -19,6 +19,8 @@ from torch import nn
 
 from .representation import ID_DIM, MOTION_DIM, OBJ_DIM
 
+_MAX_SIZE = 65536  # no size in a network config beyond this (a typo must not allocate terabytes)
+
 
 @dataclass(frozen=True)
 class NetworkConfig:
@@ -56,7 +58,23 @@ class NetworkConfig:
             bad = set(d["conditions"]) - set(CONDITION_PARTS)
             if bad or not d["conditions"]:
                 raise ValueError(f"network conditions must be some of {', '.join(CONDITION_PARTS)}, got {d['conditions']}")
-        return cls(**d)
+        for f in dataclasses.fields(cls):  # each value of its field's type and in a sane range
+            if f.name not in d or f.name == "conditions":
+                continue
+            v, default = d[f.name], f.default
+            if isinstance(default, bool):
+                if not isinstance(v, bool):
+                    raise ValueError(f"network config {f.name} must be true or false, got {v!r}")
+            elif isinstance(default, int):
+                if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= _MAX_SIZE:
+                    raise ValueError(f"network config {f.name} must be a whole number in 1..{_MAX_SIZE}, got {v!r}")
+            elif isinstance(default, float):
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v < 1.0:
+                    raise ValueError(f"network config {f.name} must be a number in [0, 1), got {v!r}")
+        cfg = cls(**d)
+        if cfg.d_model % cfg.heads:
+            raise ValueError(f"network config d_model ({cfg.d_model}) must be a multiple of heads ({cfg.heads})")
+        return cfg
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "NetworkConfig":

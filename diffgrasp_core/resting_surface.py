@@ -36,17 +36,18 @@ def resting_planes(obj_rot: np.ndarray, obj_transl: np.ndarray, points: np.ndarr
 
 
 def lift_above(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
-               obj_transl: torch.Tensor, sdf, points: np.ndarray, held: np.ndarray | None = None
-               ) -> tuple[torch.Tensor, dict]:
+               obj_transl: torch.Tensor, sdf, points: np.ndarray, held: np.ndarray | None = None,
+               planes: tuple | None = None) -> tuple[torch.Tensor, dict]:
     """Frames the lock does not hold fully (``held`` (T, 2) weights) where a hand near the resting
     object is below its surface by more than ALLOW: that hand is moved straight up until clear
     (the lift averaged over +-2 frames, at least its own per frame), its rotation and fingers
-    unchanged. Returns rotmats and the frames moved per hand."""
+    unchanged. ``planes``: ``resting_planes`` of these frames when already known (a part of a
+    longer motion: rest is judged over the whole). Returns rotmats and the frames moved per hand."""
     from .grasp_lock import shift_hands
 
     R = obj_rot.double().numpy()
     tt = obj_transl.double().numpy()
-    z0, box = resting_planes(R, tt, points)
+    z0, box = resting_planes(R, tt, points) if planes is None else planes
     T = rotmats.shape[0]
     held = np.zeros((T, 2)) if held is None else held
     frames = np.flatnonzero(np.isfinite(z0))

@@ -72,7 +72,7 @@ class SamplerConfig:
 PAPER = SamplerConfig(name="paper", steps=1000, eta=1.0, guide_at=50, blend=True, bf16=False,
                       guide=GuidanceConfig(gs_iters=100, gs_lr=1e-4, ho_iters=100, ho_lr=1e-4, feet_iters=50,
                                            feet_lr=1e-4, combined=False))
-# Chosen by measurement (docs/SAMPLING.md): 50 respaced steps, a bf16 network (where the CPU or
+# Chosen by measurement (docs/EVALUATION.md): 50 respaced steps, a bf16 network (where the CPU or
 # GPU runs bf16 faster than float32: see bf16_is_faster) with cached
 # cross-attention keys/values, one combined guidance loop (each term on its own parameters) at a
 # larger rate on vertex subsets, the grasp (wrist and hand shape) held at its segment-mean pose,
@@ -132,7 +132,7 @@ _BF16_FASTER: dict = {}
 
 
 def bf16_is_faster() -> bool:
-    """Whether this machine multiplies bfloat16 matrices faster than float32, measured once per
+    """Whether the CPU running this multiplies bfloat16 matrices faster than float32, measured once per
     process on the network's shapes (~0.1 s): CPUs with AMX or AVX512-BF16 do (about 2x), others
     emulate bfloat16 and run it 2-3x slower than float32. $DIFFGRASP_BF16=0/1 overrides."""
     env = os.environ.get("DIFFGRASP_BF16")
@@ -177,7 +177,7 @@ def _shift_transl(x: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
 def training_rest_pelvis(config: dict):
     """The rest pelvis of the body a model was trained with, as (at_zero (3,), dirs (3, 10)) so that
     pelvis(betas) = at_zero + dirs @ betas; the network's root translation is relative to it (smplx's
-    ``transl`` convention). From the model's config (recorded since session 10), else, for older
+    ``transl`` convention). From the model's config (recorded by training), else, for older
     models trained without ``--body``, the bundled free body's. None where unknown."""
     rp = config.get("rest_pelvis")
     if rp is not None:
@@ -450,7 +450,7 @@ def _hold_ratio(scene: Scene, sds: list, locals_: list) -> float:
     return float(hf["held"][need].mean())
 
 
-def quick_scores(scene: Scene, res: SampleResult) -> list[dict]:
+def quick_scores(scene: Scene, res: SampleResult, cancel=None) -> list[dict]:
     """Cheap plausibility per candidate at 15 Hz from the SDF grid (hand vertices, soles):
     penetration p95 (mm), support ratio, held ratio (the hold measure), in-grasp sliding (mm/s),
     floor depth (mm), the share of
@@ -470,6 +470,7 @@ def quick_scores(scene: Scene, res: SampleResult) -> list[dict]:
     need = moving | (tt[:, 2] > tt[:, 2].min() + 0.01)
     out = []
     for b in range(C):
+        check_cancel(cancel)
         with torch.no_grad():
             v = body(res.rotmats[b], scene.betas[None], res.transl[b], vertices=ids).vertices  # (L, n, 3)
             local = torch.einsum("tji,tkj->tki", Rt, v - tt[:, None])

@@ -5,8 +5,8 @@
 #   [CLIPS=24] bash scripts/ablations.sh DATA OUT STEPS [EVAL_JSON]
 # Resumable: run it again (with the same or a larger STEPS) and every run goes on from its last
 # checkpoint (the learning rate is constant, so a larger STEPS simply trains on). CLIPS (default 8)
-# is the number of test clips per split. Session 5 ran it with STEPS=500, session 8 with STEPS=1000
-# CLIPS=24, on 2 CPU cores (docs/EVALUATION.md "Ablations").
+# is the number of test clips per split. The tables in docs/EVALUATION.md ("Ablations") used
+# STEPS=1000 CLIPS=24, on 2 CPU cores.
 set -euo pipefail
 DATA=${1:?dataset folder}; OUT=${2:?runs folder}; STEPS=${3:?steps}; JSON=${4:-$OUT/ablations.json}
 cd "$(dirname "$0")/.."

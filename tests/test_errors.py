@@ -132,7 +132,7 @@ def test_cli_refuses_an_unwritable_output_before_generating(tmp_path, capsys):
             pytest.skip("running as a user who can write into read-only folders")
         assert main(base + ["--out", str(ro / "sub" / "y.npz")]) == 2
         err = capsys.readouterr().err.strip()
-        assert err.startswith("error: cannot write") and "\n" not in err
+        assert err.startswith("error: --out") and "cannot be written" in err and "\n" not in err
     finally:
         os.chmod(ro, 0o755)
 
@@ -142,7 +142,8 @@ def test_saved_motion_is_readable_like_other_files(tmp_path):
     permissions (0666 less the umask), so other accounts (a render farm) can read it."""
     import os
 
-    from diffgrasp_core.api import GraspMotion, _umask
+    from diffgrasp_core.api import GraspMotion
+    from diffgrasp_core.files import _umask
 
     T = 3
     m = GraspMotion(trans=np.zeros((T, 3)), poses=np.zeros((T, 165)), betas=np.zeros(10), gender="neutral",

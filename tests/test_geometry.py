@@ -122,3 +122,46 @@ def test_metrics_sdf_takes_the_sign_from_the_grid_only_where_it_is_certain():
     assert np.allclose(fast[near], exact[near], atol=1e-9)
     # a wrong hint would show: the hint is taken as given
     assert np.allclose(g.exact_sdf(pts[:5], sign=-np.ones(5)), -np.abs(exact[:5]))
+
+
+def test_a_dense_mesh_is_simplified_and_its_distance_field_leaves_other_threads_running(tmp_path):
+    """A mesh over MAX_FACES triangles is simplified (shape kept to about a millimetre) and its
+    distance field is computed in chunks: a thread standing in for Blender's UI keeps ticking,
+    and cancel stops the work."""
+    import threading
+    import time
+
+    import trimesh
+
+    from diffgrasp_core.geometry import MAX_FACES, cached_sdf, object_from_arrays
+    from diffgrasp_core.guidance import Cancelled, check_cancel
+
+    m = trimesh.creation.icosphere(subdivisions=7, radius=0.05)
+    assert len(m.faces) > MAX_FACES
+    ticks, done = [], threading.Event()
+    box = {}
+
+    def work():
+        try:
+            g = object_from_arrays(m.vertices, m.faces)
+            box["g"], box["grid"] = g, cached_sdf(g, cache_dir=tmp_path)
+        finally:
+            done.set()
+
+    th = threading.Thread(target=work)
+    th.start()
+    while not done.is_set():
+        ticks.append(time.perf_counter())
+        time.sleep(0.01)
+    th.join()
+    g = box["g"]
+    assert g.simplified_from == len(m.faces) and len(g.faces) <= MAX_FACES
+    r = np.linalg.norm(g.vertices, axis=1)
+    assert np.abs(r - 0.05).max() < 1e-3
+    gaps = np.diff(ticks)
+    assert len(gaps) > 5 and gaps.max() < 2.0, gaps.max()
+    ev = threading.Event()
+    ev.set()
+    g2 = object_from_arrays(m.vertices * 1.01, m.faces)
+    with pytest.raises(Cancelled):
+        cached_sdf(g2, cache_dir=tmp_path, cancel=lambda: check_cancel(ev))

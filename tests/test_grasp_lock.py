@@ -371,3 +371,30 @@ def test_the_releasing_hand_holds_on_until_the_receiving_hand_has_closed():
     assert np.array_equal(out[:, 1], held[:, 1])
     need[20:] = False  # released where nothing needs a hand (put down): unchanged
     assert np.array_equal(grasp_lock.overlap_handovers(held, need, settle=6), held)
+
+
+def test_the_lock_in_parts_matches_the_lock_whole_and_stops_on_cancel(scene):
+    """A long motion is locked in parts with context either side (bounded memory, cancel between
+    parts): the same result as one solve, to a fraction of a millimetre, and Cancelled when the
+    event is set."""
+    import threading
+
+    from diffgrasp_core.guidance import Cancelled
+
+    body, rm, tr, R, t, sdf, ids = scene
+    lp = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t, sdf, ids, support=0, shape_frames=0)
+    whole, rep_w = grasp_lock.lock(body, torch.zeros(10), rm, tr, R, t, sdf, lp, chunk=1000)
+    grasp_lock.LOCK_MARGIN, keep = 4, grasp_lock.LOCK_MARGIN
+    try:
+        parts, rep_p = grasp_lock.lock(body, torch.zeros(10), rm, tr, R, t, sdf, lp, chunk=6)
+        ev = threading.Event()
+        ev.set()
+        with pytest.raises(Cancelled):
+            grasp_lock.lock(body, torch.zeros(10), rm, tr, R, t, sdf, lp, chunk=6, cancel=ev)
+    finally:
+        grasp_lock.LOCK_MARGIN = keep
+    hand = body.vertex_set("right_hand")
+    a = _object_frame(body, whole, tr, R, t, hand)
+    b = _object_frame(body, parts, tr, R, t, hand)
+    assert float((a - b).norm(dim=-1).max()) < 5e-4
+    assert rep_p["released"].shape == rep_w["released"].shape

@@ -4,6 +4,7 @@ import math
 import subprocess
 import sys
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -178,7 +179,22 @@ BAD = [
     (dict(seed="0"), "seed must be an integer"),
     (dict(seed=-1), "seed must be an integer"),
     (dict(guidance="no"), "guidance must be True or False"),
-    (dict(sampler=["fast"]), "unknown sampler"),
+    (dict(sampler=["fast"]), "sampler must be a string"),
+    (dict(fps=1e6), "resample the motion"),
+    (dict(fps=1e3, keyframes=lift_keys(1e3, 0.3)), "too short"),
+    (dict(keyframes="nope"), "keyframes must be a list"),
+    (dict(mesh_path=123, vertices=None, faces=None), "mesh_path must be a path"),
+    (dict(betas=5.0), "betas must be a list"),
+    (dict(betas=[0.0, 1e9]), r"betas\[1\] = 1e\+09 is outside the body's shape range"),
+    (dict(seed=True), "seed must be an integer"),
+    (dict(samples="2"), "samples must be an integer"),
+    (dict(start="0,0,0"), "start .* must be a list of numbers"),
+    (dict(hand=None), "hand must be a string"),
+    (dict(max_duration=0), "max_duration must be a positive number"),
+    (dict(max_duration=1.0), "more than the limit of"),
+    (dict(keyframes=[{"frame": 0, "location": [0.1, -0.45, -0.5], "rotation_quaternion": [1, 0, 0, 0]},
+                     {"frame": 30, "location": [0.1, -0.45, 0.8], "rotation_quaternion": [1, 0, 0, 0]}]),
+     "below the floor"),
     (dict(options={"lock": "no"}), "option lock must be True or False"),
     (dict(options={"look": 0}), "option look must be True or False"),
     (dict(options={"guide_contact_threshold": "0.1"}), "option guide_contact_threshold must be a number"),
@@ -268,6 +284,26 @@ def test_cancel_stops_generation(tiny_model, box):
 
     with pytest.raises(Cancelled):
         generate(request(tiny_model, box), progress=progress, cancel=ev)
+
+
+def test_cancel_is_honoured_in_every_stage(tiny_model, box):
+    """The event set as each stage starts: Cancelled, soon (a second on an idle machine; the bound
+    here is loose for loaded test machines), in every stage but the last."""
+    stages = []
+    generate(request(tiny_model, box, steps=4), progress=lambda f, s: stages.append(s) if s not in stages else None)
+    assert {"preparing", "object distance field", "denoising", "grasp lock", "ranking", "metrics"} <= set(stages)
+    for stage in stages[:-1]:
+        ev = threading.Event()
+        when = []
+
+        def progress(f, s, stage=stage, ev=ev, when=when):
+            if s == stage and not ev.is_set():
+                ev.set()
+                when.append(time.perf_counter())
+
+        with pytest.raises(Cancelled):
+            generate(request(tiny_model, box, steps=4), progress=progress, cancel=ev)
+        assert time.perf_counter() - when[0] < 5.0, stage
 
 
 def test_placement_pins_the_start(tiny_model, box):
@@ -532,3 +568,37 @@ def test_a_mesh_far_from_its_origin_is_grasped_as_the_same_mesh(tiny_model, box)
                               start=start))
     assert np.abs(a.trans - b.trans).max() < 2e-3 and np.abs(a.poses - b.poses).max() < 2e-2
     assert np.allclose(b.object_poses, M_far, atol=1e-5) and np.allclose(a.object_poses, M, atol=1e-5)
+
+
+def test_fractional_face_indices_and_a_directory_mesh_are_refused(tiny_model, box, tmp_path):
+    with pytest.raises(RequestError, match="faces must be whole vertex indices"):
+        generate(request(tiny_model, box, faces=box[1] + 0.5))
+    with pytest.raises(RequestError, match="is a folder, not a file"):
+        generate(request(tiny_model, box, vertices=None, faces=None, mesh_path=str(tmp_path)))
+
+
+def test_cli_ctrl_c_exits_130_with_one_line_and_writes_nothing(tiny_model, box, tmp_path):
+    import signal
+    import trimesh
+
+    trimesh.Trimesh(*box).export(tmp_path / "box.ply")
+    (tmp_path / "m.json").write_text(json.dumps({"fps": 30, "keyframes": lift_keys(30.0, 20.0)}))
+    out = tmp_path / "o.npz"
+    p = subprocess.Popen([sys.executable, "-m", "diffgrasp_core", "generate", "--object", str(tmp_path / "box.ply"),
+                          "--motion", str(tmp_path / "m.json"), "--model", str(tiny_model), "--out", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         # a shell's background job starts with Ctrl-C ignored: restore it for the child
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    deadline = time.time() + 120
+    err = ""
+    while time.time() < deadline:  # wait until it is generating (the progress bar shows a stage)
+        line = p.stderr.read(1)
+        err += line
+        if "%" in err or p.poll() is not None:
+            break
+    time.sleep(1.0)
+    p.send_signal(signal.SIGINT)
+    _, rest = p.communicate(timeout=60)
+    assert p.returncode == 130, err + rest
+    assert "cancelled: nothing was written" in rest and "Traceback" not in rest
+    assert not out.exists() and not [f for f in tmp_path.iterdir() if f.name.startswith(".o.npz")]

@@ -1,6 +1,6 @@
 """Build the free SMPL-X-format body from the `anny` package's CC0 MakeHuman mesh.
 
-Run ``python -m diffgrasp_core build-body`` (needs the dev extra: ``anny``). Steps (docs/BODY.md):
+Run ``python -m diffgrasp_core build-body`` (needs the dev extra: ``anny``). Steps (models/body/README.md):
 1. sample adult phenotypes with anny's calibrated shape distribution and take each rest mesh
    (A-pose, z-up, facing -y) with its bone heads/tails and skin weights;
 2. map anny's MakeHuman bones onto SMPL-X's 55 joints; every other bone's skin weight goes to its
