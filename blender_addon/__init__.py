@@ -66,47 +66,149 @@ def _apply_shape(self, context):
         self.betas = SHAPES[self.shape]
 
 
+def _fill_manual_range(self, context):
+    """Unticking "Object's animated range" the first time fills the frames with the scene's range
+    (not 1-120); values the user has set are kept."""
+    if not self.use_scene_range and not (self.is_property_set("frame_start") or self.is_property_set("frame_end")):
+        scene = self.id_data
+        self.frame_start, self.frame_end = scene.frame_start, scene.frame_end
+
+
+def _grasp_target_poll(self, ob) -> bool:
+    """The Object picker lists what can be grasped: meshes (and curves, text: read through their
+    mesh), not the characters this add-on made."""
+    return scene_io.target_problem(ob) is None
+
+
+def lock_applies(s) -> bool:
+    """Whether "Lock hands to the object" does anything with these settings: the core runs the
+    lock only on the fast sampler with some guidance on (api._generate)."""
+    return s.quality == "FAST" and (s.guide_gs or s.guide_ho or s.guide_feet)
+
+
 HAND_ITEMS = [("AUTO", "Auto", "The model chooses, from where the object moves"),
               ("LEFT", "Left", "Grasp with the left hand: the body stands with the object on its left "
-                               "(without a Start Empty)"),
+                               "(without a Stand at Empty)"),
               ("RIGHT", "Right", "Grasp with the right hand: the body stands with the object on its right "
-                                 "(without a Start Empty)")]
+                                 "(without a Stand at Empty)")]
+BODY_ITEMS = [("FREE", "Free body", "The bundled body (CC0, built from MakeHuman), in the SMPL-X format"),
+              ("SMPLX", "SMPL-X files", "Your own SMPL-X body files (the folder set in the add-on preferences)")]
+GENDER_ITEMS = [("neutral", "Neutral", "SMPLX_NEUTRAL.npz"), ("male", "Male", "SMPLX_MALE.npz"),
+                ("female", "Female", "SMPLX_FEMALE.npz")]
+QUALITY_ITEMS = [("FAST", "Fast (50 steps)", "50 denoising steps, then the corrections and the hand lock (the "
+                                             "default)"),
+                 ("PAPER", "Paper (1000 steps)", "The authors' original sampler: about 8 times slower, no hand lock; "
+                                                 "to compare with the paper")]
+SHAPE_ITEMS = [("AVERAGE", "Average", "The average body"), ("TALL", "Tall", "Taller than average"),
+               ("SHORT", "Short", "Shorter than average"), ("BROAD", "Broad", "A broader, heavier build"),
+               ("SLIM", "Slim", "A slimmer build"), ("CUSTOM", "Custom", "Set the 10 shape values (Betas) yourself")]
+TIPS = {  # tooltips shared by the panel's settings and the operator's properties
+    "frame_start": "The first frame of the generated motion",
+    "frame_end": "The last frame of the generated motion",
+    "body": "Which body the character gets",
+    "gender": "Which of your SMPL-X body files: neutral, male or female",
+    "betas": "The body's 10 shape values (SMPL-X betas, about -3..3): the first mostly changes the height, the "
+             "second the build, the others finer proportions",
+    "start_empty": "Optional Empty where the character stands at the first frame: its location places the hips, its "
+                   "-Y axis (the way Blender's Front view looks) is the way the character faces",
+    "quality": "How long the generator works on the motion",
+    "guide_gs": "While a hand holds the object, keep the hand in the same place on it as the object moves, so the "
+                "grip does not drift or slide (bends the arms and upper body)",
+    "guide_ho": "Bring the holding hand's fingers and palm onto the object's surface, and push them out where they "
+                "sink into it",
+    "guide_feet": "Keep the character on the floor (z = 0): raises the body where a foot or any part sinks below it",
+    "lock_grasp": "Held hands move rigidly with the object (no sliding; the torso leans where the arm alone cannot "
+                  "reach). Only with Fast quality and at least one of the corrections above on",
+    "hand": "Which hand grasps the object (Auto: the model chooses, from where the object moves)",
+    "seed": "The random start of the generation: the same seed and settings give the same motion. Unpinned, it moves "
+            "on after each Generate so that each click gives a new variation",
+    "candidates": "Generate several and keep the most plausible (4: fewer dropped grasps, less penetration and "
+                  "sliding, about 3x the time)",
+    "replace": "Remove the characters generated earlier for this object once the new one is built (off: the new one "
+               "is added beside them)",
+}
 
 
 class DiffGraspSettings(bpy.types.PropertyGroup):
-    target: PointerProperty(name="Object", type=bpy.types.Object,
-                            description="The animated object to grasp (default: the active object)")
-    use_scene_range: BoolProperty(name="Object's animated range", default=True,
-                                  description="Use the object's keyframed range (else the range below)")
-    frame_start: IntProperty(name="Start", default=1)
-    frame_end: IntProperty(name="End", default=120)
-    body: EnumProperty(name="Body", items=[("FREE", "Free body", "The bundled CC0 SMPL-X-format body"),
-                                           ("SMPLX", "SMPL-X files", "Your SMPL-X files (folder in the preferences)")])
-    gender: EnumProperty(name="Gender", items=[("neutral", "Neutral", ""), ("male", "Male", ""), ("female", "Female", "")])
-    shape: EnumProperty(name="Shape", update=_apply_shape,
-                        items=[("AVERAGE", "Average", ""), ("TALL", "Tall", ""), ("SHORT", "Short", ""),
-                               ("BROAD", "Broad", ""), ("SLIM", "Slim", ""), ("CUSTOM", "Custom", "The betas below")])
-    betas: FloatVectorProperty(name="Betas", size=10, default=(0.0,) * 10, soft_min=-3, soft_max=3)
-    start_empty: PointerProperty(name="Start", type=bpy.types.Object,
-                                 description="Optional Empty: its location and heading (its -Y axis, Blender's "
-                                             "front) pin where the body starts",
+    target: PointerProperty(name="Object", type=bpy.types.Object, poll=_grasp_target_poll,
+                            description="The animated object the character grasps: a mesh (curves and text are used "
+                                        "through their mesh). Empty: the active object")
+    use_scene_range: BoolProperty(name="Object's animated range", default=True, update=_fill_manual_range,
+                                  description="On: from the object's first to its last keyframe (its parents' keys "
+                                              "count; the scene's range where it has none). Off: the frames below")
+    frame_start: IntProperty(name="First frame", default=1, description=TIPS["frame_start"])
+    frame_end: IntProperty(name="Last frame", default=120, description=TIPS["frame_end"])
+    body: EnumProperty(name="Body", items=BODY_ITEMS, description=TIPS["body"])
+    gender: EnumProperty(name="Gender", items=GENDER_ITEMS, description=TIPS["gender"])
+    shape: EnumProperty(name="Shape", update=_apply_shape, items=SHAPE_ITEMS,
+                        description="The character's proportions: a preset, or Custom to set the shape values")
+    betas: FloatVectorProperty(name="Betas", size=10, default=(0.0,) * 10, soft_min=-3, soft_max=3,
+                               description=TIPS["betas"])
+    start_empty: PointerProperty(name="Stand at", type=bpy.types.Object, description=TIPS["start_empty"],
                                  poll=lambda self, ob: ob.type == "EMPTY")
-    quality: EnumProperty(name="Quality", items=[("FAST", "Fast", "Respaced steps (default)"),
-                                                 ("PAPER", "Paper (1000 steps)", "The authors' sampler: slow")])
-    guide_gs: BoolProperty(name="Grasp stabilisation", default=True)
-    guide_ho: BoolProperty(name="Hand-object", default=True)
-    guide_feet: BoolProperty(name="Feet", default=True)
-    lock_grasp: BoolProperty(name="Lock hands to the object", default=True,
-                             description="Held hands move rigidly with the object (no sliding; the torso leans where the arm alone "
-                                         "cannot reach); the fast sampler only")
-    hand: EnumProperty(name="Hand", items=HAND_ITEMS)
-    seed: IntProperty(name="Seed", default=0, min=0)
-    candidates: IntProperty(name="Candidates", default=1, min=1, max=16,
-                            description="Generate several and keep the most plausible (4: fewer dropped grasps, "
-                                        "less penetration and sliding, about 3x the time)")
-    replace: BoolProperty(name="Replace previous", default=False,
-                          description="Replace the previously generated character instead of adding one")
+    quality: EnumProperty(name="Quality", items=QUALITY_ITEMS, description=TIPS["quality"])
+    guide_gs: BoolProperty(name="Steady grip", default=True, description=TIPS["guide_gs"])
+    guide_ho: BoolProperty(name="Hands on the surface", default=True, description=TIPS["guide_ho"])
+    guide_feet: BoolProperty(name="Feet on the floor", default=True, description=TIPS["guide_feet"])
+    lock_grasp: BoolProperty(name="Lock hands to the object", default=True, description=TIPS["lock_grasp"])
+    hand: EnumProperty(name="Hand", items=HAND_ITEMS, description=TIPS["hand"])
+    seed: IntProperty(name="Seed", default=0, min=0, description=TIPS["seed"])
+    pin_seed: BoolProperty(name="Pin seed", default=False,
+                           description="Keep this seed for every Generate (to repeat a result, or change one setting "
+                                       "and compare); off: each Generate uses the seed shown, then moves it on")
+    candidates: IntProperty(name="Candidates", default=1, min=1, max=16, description=TIPS["candidates"])
+    replace: BoolProperty(name="Replace previous", default=False, description=TIPS["replace"])
     last_metrics: StringProperty(default="")
+    last_seed: IntProperty(default=-1)  # the seed of the last result (-1: none yet)
+
+
+SEED_LIMIT = 2 ** 31  # Blender's IntProperty is 32-bit
+
+
+def next_seed(seed: int, candidates: int) -> int:
+    """The seed after a run of ``candidates`` (seeds seed .. seed + candidates - 1 were used)."""
+    return (int(seed) + max(1, int(candidates))) % SEED_LIMIT
+
+
+RESULT_LINES = (  # (metric from diffgrasp_core metrics.py / naturalness.py, what an animator reads, format)
+    ("hold_ratio", "Held (firm grip)", lambda v: f"{100 * v:.0f}% of frames"),
+    ("support_ratio", "A hand on it", lambda v: f"{100 * v:.0f}% of frames"),
+    ("hand_penetration_p95_mm", "Hands into the object", lambda v: f"{v:.1f} mm"),
+    ("in_grasp_sliding_mm_s", "Hands sliding on it", lambda v: f"{v:.0f} mm/s"),
+    ("foot_skate_planted_mm_s", "Feet skating", lambda v: f"{v:.0f} mm/s"),
+    ("body_object_penetration_max_mm", "Object through the body", lambda v: f"{v:.0f} mm"),
+    ("lean_back_deg", "Leaning back", lambda v: f"{v:.0f}\u00b0"),
+    ("pops", "Pops (joint snaps)", lambda v: f"{v:.0f}"),
+    ("joint_out_of_range_pct", "Joints past their range", lambda v: f"{v:.1f}% of the time"),
+    ("steps", "Steps taken", lambda v: f"{v:.0f}"),
+)
+
+
+def result_lines(metrics: dict) -> list[tuple[str, str]]:
+    """(label, value) rows for the panel's "Last result" box, in words an animator reads; a metric
+    the motion does not have, or one that does not apply (NaN), is left out."""
+    import math
+
+    out = []
+    for key, label, fmt in RESULT_LINES:
+        v = metrics.get(key)
+        if isinstance(v, (int, float)) and math.isfinite(v):
+            out.append((label, fmt(v)))
+    return out
+
+
+def generate_blocker(context) -> str | None:
+    """Why Generate cannot run now (None: it can): the button is greyed with this as its tooltip.
+    Scripts name their object (``object_name``), which poll() cannot see: the object is checked
+    here only in the 3D Viewport (the panel, F3 there); elsewhere the operator itself refuses a bad
+    one with the same message."""
+    if DIFFGRASP_OT_generate_grasp.running:
+        return "a grasp is being generated: wait for it to finish, or press Esc to cancel it"
+    area = getattr(context, "area", None)
+    if area is None or area.type != "VIEW_3D":
+        return None
+    s = getattr(context.scene, "diffgrasp", None)
+    return scene_io.target_problem((s.target if s is not None else None) or context.active_object)
 
 
 def _settings_dict(op) -> dict:
@@ -138,31 +240,50 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
     """Generate an SMPL-X character grasping the object over the frame range"""
     bl_idname = "diffgrasp.generate_grasp"
     bl_label = "Generate Grasp"
-    bl_options = {"REGISTER", "UNDO"}
+    # UNDO without REGISTER: the result is one undo step, but there is no Adjust Last Operation
+    # panel (changing a value there would re-run a whole generation synchronously, with no
+    # progress and no Esc); Blender offers that panel only to operators with both flags
+    bl_options = {"UNDO"}
 
     object_name: StringProperty(name="Object", description="Object to grasp (default: the active object)")
-    frame_start: IntProperty(name="Start", default=-1,
-                             description="First frame (unset, or Start and End both -1: the object's animated range)")
-    frame_end: IntProperty(name="End", default=-1, description="Last frame (unset: the object's animated range)")
-    body: EnumProperty(name="Body", items=[("FREE", "Free body", ""), ("SMPLX", "SMPL-X files", "")])
-    gender: EnumProperty(name="Gender", items=[("neutral", "Neutral", ""), ("male", "Male", ""), ("female", "Female", "")])
-    betas: FloatVectorProperty(name="Betas", size=10, default=(0.0,) * 10)
-    start_empty: StringProperty(name="Start Empty", description="Name of an Empty pinning the start (optional)")
-    quality: EnumProperty(name="Quality", items=[("FAST", "Fast", ""), ("PAPER", "Paper", "")])
-    guide_gs: BoolProperty(name="Grasp stabilisation", default=True)
-    guide_ho: BoolProperty(name="Hand-object", default=True)
-    guide_feet: BoolProperty(name="Feet", default=True)
-    lock_grasp: BoolProperty(name="Lock hands to the object", default=True)
-    hand: EnumProperty(name="Hand", items=HAND_ITEMS)
-    seed: IntProperty(name="Seed", default=0, min=0)
-    candidates: IntProperty(name="Candidates", default=1, min=1, max=16)
-    replace: BoolProperty(name="Replace previous", default=False)
+    frame_start: IntProperty(name="First frame", default=-1,
+                             description="First frame (unset, or First and Last both -1: the object's animated range)")
+    frame_end: IntProperty(name="Last frame", default=-1, description="Last frame (unset: the object's animated range)")
+    body: EnumProperty(name="Body", items=BODY_ITEMS, description=TIPS["body"])
+    gender: EnumProperty(name="Gender", items=GENDER_ITEMS, description=TIPS["gender"])
+    betas: FloatVectorProperty(name="Betas", size=10, default=(0.0,) * 10, description=TIPS["betas"])
+    start_empty: StringProperty(name="Stand at Empty", description="Name of an Empty where the character stands at the "
+                                                                   "first frame, facing its -Y axis (optional)")
+    quality: EnumProperty(name="Quality", items=QUALITY_ITEMS, description=TIPS["quality"])
+    guide_gs: BoolProperty(name="Steady grip", default=True, description=TIPS["guide_gs"])
+    guide_ho: BoolProperty(name="Hands on the surface", default=True, description=TIPS["guide_ho"])
+    guide_feet: BoolProperty(name="Feet on the floor", default=True, description=TIPS["guide_feet"])
+    lock_grasp: BoolProperty(name="Lock hands to the object", default=True, description=TIPS["lock_grasp"])
+    hand: EnumProperty(name="Hand", items=HAND_ITEMS, description=TIPS["hand"])
+    seed: IntProperty(name="Seed", default=0, min=0, description="The random seed (the same seed and settings give "
+                                                                 "the same motion)")
+    candidates: IntProperty(name="Candidates", default=1, min=1, max=16, description=TIPS["candidates"])
+    replace: BoolProperty(name="Replace previous", default=False, description=TIPS["replace"])
     model: StringProperty(name="Model folder", default="", description="Empty: the bundled model")
     export_path: StringProperty(name="Export .npz", default="", subtype="FILE_PATH",
                                 description="Also write the motion as an SMPL-X .npz (AMASS layout) here")
+    use_panel: BoolProperty(name="Use the panel's settings", default=False, options={"HIDDEN", "SKIP_SAVE"},
+                            description="Take the settings from the DiffGrasp panel, as its button does (the panel's "
+                                        "seed then moves on unless pinned); invoking always does")
 
+    running = False  # one generation at a time (poll() greys the button while one runs)
     _thread = None
     _timer = None
+    _cancel = None
+
+    @classmethod
+    def poll(cls, context):
+        reason = generate_blocker(context)
+        if reason:
+            if hasattr(cls, "poll_message_set"):
+                cls.poll_message_set(reason)
+            return False
+        return True
 
     # --- shared steps ---
     def _prepare(self, context):
@@ -191,7 +312,7 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
         if self.start_empty:
             emp = bpy.data.objects.get(self.start_empty)
             if emp is None or emp.type != "EMPTY":
-                raise scene_io.SceneError(f"start '{self.start_empty}' is not an Empty in this file")
+                raise scene_io.SceneError(f"Stand at: '{self.start_empty}' is not an Empty in this file")
             st["start"] = _start_from_empty(emp, lo, context)
         prefs = _prefs(context)
         st["smplx_dir"] = prefs.smplx_dir if prefs else ""
@@ -229,6 +350,7 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
             self.report({"WARNING"}, f"the '{scene_io.COLLECTION}' collection is excluded from this view layer: "
                                      f"tick it in the Outliner to see {rig.name}")
         rig["diffgrasp_target"] = ob.name
+        rig["diffgrasp_seed"] = int(st["seed"])  # with the same settings (candidates too), this seed repeats it
         import json as _json
 
         timings = dict(motion.timings, blender_write=time.perf_counter() - t_build)
@@ -241,6 +363,10 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
         summary = json.dumps({k: round(v, 4) for k, v in motion.metrics.items()})
         if settings is not None:
             settings.last_metrics = summary
+            settings.last_seed = int(st["seed"])
+            # the next click gives a new variation (unless pinned, or the seed was edited meanwhile)
+            if self.use_panel and not settings.pin_seed and settings.seed == st["seed"]:
+                settings.seed = next_seed(st["seed"], st["candidates"])
         for w in motion.warnings:
             self.report({"WARNING"}, w)
         m = motion.metrics
@@ -255,6 +381,34 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
 
     # --- background / scripted: synchronous ---
     def execute(self, context):
+        cls = DIFFGRASP_OT_generate_grasp
+        if cls.running:  # poll() refuses this too; a call from inside a running one lands here
+            return self._fail(generate_blocker(context))
+        cls.running = True
+        try:
+            if self.use_panel:
+                self._use_panel_settings(context)
+            return self._execute(context)
+        finally:
+            cls.running = False
+
+    def _use_panel_settings(self, context):
+        """The panel's settings into this run's properties (model and export_path stay as given)."""
+        s = context.scene.diffgrasp
+        self.use_panel = True
+        target = s.target or context.active_object
+        self.object_name = target.name if target else ""
+        if s.use_scene_range:
+            self.frame_start = self.frame_end = -1
+        else:
+            self.frame_start, self.frame_end = s.frame_start, s.frame_end
+        for k in ("body", "gender", "quality", "guide_gs", "guide_ho", "guide_feet", "lock_grasp", "seed", "candidates",
+                  "replace", "hand"):
+            setattr(self, k, getattr(s, k))
+        self.betas = s.betas
+        self.start_empty = s.start_empty.name if s.start_empty else ""
+
+    def _execute(self, context):
         try:
             c, req, st, ob = self._prepare(context)
         except (core_bridge.MissingDependencies, scene_io.SceneError) as e:
@@ -283,20 +437,12 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
 
     # --- interactive: modal with a worker thread ---
     def invoke(self, context, event):
-        s = context.scene.diffgrasp
-        target = s.target or context.active_object
-        self.object_name = target.name if target else ""
-        if s.use_scene_range:
-            self.frame_start = self.frame_end = -1
-        else:
-            self.frame_start, self.frame_end = s.frame_start, s.frame_end
-        for k in ("body", "gender", "quality", "guide_gs", "guide_ho", "guide_feet", "lock_grasp", "seed", "candidates",
-                  "replace", "hand"):
-            setattr(self, k, getattr(s, k))
-        self.betas = s.betas
-        self.start_empty = s.start_empty.name if s.start_empty else ""
+        if DIFFGRASP_OT_generate_grasp.running:
+            return self._fail(generate_blocker(context))
+        self.use_panel = True
         if bpy.app.background:
             return self.execute(context)
+        self._use_panel_settings(context)
         try:
             self._c, self._req, self._st, ob = self._prepare(context)
         except (core_bridge.MissingDependencies, ValueError) as e:
@@ -314,6 +460,7 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
                 self._state["error"] = e
 
         self._thread = threading.Thread(target=work, daemon=True)
+        DIFFGRASP_OT_generate_grasp.running = True  # cleared in _finish, on every way out
         self._thread.start()
         wm = context.window_manager
         self._timer = wm.event_timer_add(0.2, window=context.window)
@@ -322,12 +469,20 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def _finish(self, context):
+        DIFFGRASP_OT_generate_grasp.running = False
         wm = context.window_manager
         if self._timer is not None:
             wm.event_timer_remove(self._timer)
             self._timer = None
         wm.progress_end()
-        context.workspace.status_text_set(None)
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)
+
+    def cancel(self, context):
+        """Blender ends the modal run itself (a file is opened, the window closes): stop the worker."""
+        if self._cancel is not None:
+            self._cancel.set()
+        self._finish(context)
 
     def modal(self, context, event):
         if event.type == "ESC":
@@ -401,7 +556,7 @@ class DIFFGRASP_OT_install_dependencies(bpy.types.Operator):
             self.report({"ERROR"}, f"pip failed: {err[-1][:200]}{hint}; the whole log: {log}")
             return {"CANCELLED"}
         core_bridge.user_site(target)
-        status = core_bridge.dependency_status()
+        status = core_bridge.dependency_status(refresh=True, deep=True)  # the panel checks again, and for real
         if status:
             self.report({"ERROR"}, f"installed, but still not importable: {status} (restart Blender)")
             return {"CANCELLED"}
@@ -489,7 +644,7 @@ class DIFFGRASP_PT_panel(bpy.types.Panel):
     def draw(self, context):
         s = context.scene.diffgrasp
         lay = self.layout
-        status = core_bridge.dependency_status()
+        status = core_bridge.dependency_status()  # cached: no import in draw()
         if status:
             lay.label(text="Dependencies missing", icon="ERROR")
             lay.label(text=status)
@@ -514,33 +669,66 @@ class DIFFGRASP_PT_panel(bpy.types.Panel):
         lay.prop(s, "start_empty")
         lay.prop(s, "hand")
         lay.prop(s, "quality")
-        g = lay.column(heading="Guidance")
+        g = lay.column(heading="Corrections")
         g.prop(s, "guide_gs")
         g.prop(s, "guide_ho")
         g.prop(s, "guide_feet")
-        g.prop(s, "lock_grasp")
-        row = lay.row()
+        lock = g.column()
+        lock.active = lock_applies(s)  # greyed where the core does not run the lock
+        lock.prop(s, "lock_grasp")
+        if not lock.active:
+            lock.label(text="The lock needs a correction on" if s.quality == "FAST"
+                       else "The lock runs with Fast quality only", icon="INFO")
+        row = lay.row(align=True)
         row.prop(s, "seed")
-        row.prop(s, "candidates")
+        row.prop(s, "pin_seed", text="", icon="PINNED" if s.pin_seed else "UNPINNED")
+        lay.prop(s, "candidates")
         lay.prop(s, "replace")
         lay.operator(DIFFGRASP_OT_generate_grasp.bl_idname, icon="HAND")
+        reason = generate_blocker(context)
+        if reason:
+            lay.label(text=reason, icon="INFO")
         if s.last_metrics:
             import json
 
             box = lay.box()
             box.label(text="Last result")
-            for k, v in json.loads(s.last_metrics).items():
-                box.label(text=f"{k.replace('_', ' ')}: {v:.3g}")
+            for label, value in result_lines(json.loads(s.last_metrics)):
+                split = box.split(factor=0.6)
+                split.label(text=label)
+                split.label(text=value)
+            if s.last_seed >= 0:
+                row = box.row()
+                row.label(text=f"Seed {s.last_seed}")
+                row.operator(DIFFGRASP_OT_pin_last_seed.bl_idname, icon="PINNED")
+
+
+class DIFFGRASP_OT_pin_last_seed(bpy.types.Operator):
+    """Set the seed to the last result's and pin it: Generate with the same settings repeats that result"""
+    bl_idname = "diffgrasp.pin_last_seed"
+    bl_label = "Pin This Seed"
+    bl_options = {"UNDO", "INTERNAL"}
+
+    @classmethod
+    def poll(cls, context):
+        s = getattr(context.scene, "diffgrasp", None)
+        return s is not None and s.last_seed >= 0
+
+    def execute(self, context):
+        s = context.scene.diffgrasp
+        s.seed, s.pin_seed = s.last_seed, True
+        return {"FINISHED"}
 
 
 classes = (DIFFGRASP_AP_preferences, DiffGraspSettings, DIFFGRASP_OT_generate_grasp,
-           DIFFGRASP_OT_install_dependencies, DIFFGRASP_PT_panel)
+           DIFFGRASP_OT_install_dependencies, DIFFGRASP_OT_pin_last_seed, DIFFGRASP_PT_panel)
 
 
 def register():
     for cls in classes:
         bpy.utils.register_class(cls)
     bpy.types.Scene.diffgrasp = PointerProperty(type=DiffGraspSettings)
+    core_bridge.forget_dependency_status()  # checked again once per session (enabling counts)
     core_bridge.user_site(_site_packages())
 
 

@@ -5,6 +5,7 @@ extension, or installed), turn operator settings into a ``GraspRequest``, and th
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -20,46 +21,99 @@ def user_site(path: str | None) -> None:
     """Put the extension's own site-packages (where Install Dependencies puts torch) on sys.path."""
     if path and Path(path).is_dir() and path not in sys.path:
         sys.path.insert(0, path)
+        forget_dependency_status()
 
 
 def drop_user_site(path: str | None) -> None:
     """Undo user_site (the add-on is disabled or removed)."""
     while path and path in sys.path:
         sys.path.remove(path)
+    forget_dependency_status()
+
+
+def forget_dependency_status() -> None:
+    """The next dependency_status() checks again (the add-on was enabled, a folder was added)."""
+    global _status
+    _status = _UNCHECKED
+
+
+DEPENDENCIES = ("torch", "scipy", "trimesh", "igl", "safetensors")  # what the core imports beyond numpy
+_UNCHECKED = object()
+_status = _UNCHECKED  # dependency_status's answer, kept for the Blender session
+
+
+def _core_name() -> str:
+    return f"{__package__}.diffgrasp_core" if (HERE / "diffgrasp_core" / "__init__.py").is_file() else "diffgrasp_core"
+
+
+def _missing(what: str) -> str:
+    return (f"{what} is not installed in Blender's Python: use Install Dependencies in the DiffGrasp panel or the "
+            "add-on preferences")
 
 
 def core():
-    """The diffgrasp_core package: the copy bundled in the extension, else an installed one."""
-    for mod in ("torch", "scipy", "trimesh", "igl", "safetensors"):
-        what = "PyTorch" if mod == "torch" else mod
-        try:
-            importlib.import_module(mod)
-        except ImportError as e:
-            raise MissingDependencies(f"{what} is not installed in Blender's Python: use Install Dependencies in the "
-                                      "DiffGrasp panel or the add-on preferences") from e
-        except Exception as e:  # e.g. OSError where a binary library fails to load (Windows DLLs)
-            raise MissingDependencies(f"{what} is installed but does not load ({type(e).__name__}: "
-                                      f"{(str(e).splitlines() or [''])[0][:120]}): reinstall it with Install "
-                                      "Dependencies") from e
-    from types import SimpleNamespace
-
-    name = f"{__package__}.diffgrasp_core" if (HERE / "diffgrasp_core" / "__init__.py").is_file() else "diffgrasp_core"
+    """The diffgrasp_core package: the copy bundled in the extension, else an installed one.
+    Imports torch (about a second the first time): call it from operators, never from draw()."""
+    global _status
     try:
-        mods = {k: importlib.import_module(f"{name}.{m}") for k, m in
-                (("api", "api"), ("fmt", "body.smplx_format"), ("rotations", "rotations"), ("guidance", "guidance"),
-                 ("body_model", "body.model"))}
-    except ImportError as e:
-        raise MissingDependencies(f"the DiffGrasp core could not be imported ({e}): reinstall the extension") from e
+        for mod in DEPENDENCIES:
+            what = "PyTorch" if mod == "torch" else mod
+            try:
+                importlib.import_module(mod)
+            except ImportError as e:
+                raise MissingDependencies(_missing(what)) from e
+            except Exception as e:  # e.g. OSError where a binary library fails to load (Windows DLLs)
+                raise MissingDependencies(f"{what} is installed but does not load ({type(e).__name__}: "
+                                          f"{(str(e).splitlines() or [''])[0][:120]}): reinstall it with Install "
+                                          "Dependencies") from e
+        from types import SimpleNamespace
+
+        name = _core_name()
+        try:
+            mods = {k: importlib.import_module(f"{name}.{m}") for k, m in
+                    (("api", "api"), ("fmt", "body.smplx_format"), ("rotations", "rotations"), ("guidance", "guidance"),
+                     ("body_model", "body.model"))}
+        except ImportError as e:
+            raise MissingDependencies(f"the DiffGrasp core could not be imported ({e}): reinstall the extension") from e
+    except MissingDependencies as e:
+        _status = str(e)  # the panel shows the real failure (and Install Dependencies) from now on
+        raise
+    _status = None
     return SimpleNamespace(**mods)
 
 
-def dependency_status() -> str | None:
-    """None when everything imports, else a one-line reason."""
+def _findable(name: str) -> bool:
     try:
-        core()
-        return None
-    except MissingDependencies as e:
-        return str(e)
+        return importlib.util.find_spec(name) is not None
+    except (ImportError, ValueError):  # a missing parent package; a module without a spec
+        return False
+
+
+def dependency_status(refresh: bool = False, deep: bool = False) -> str | None:
+    """None when the core's dependencies are there, else a one-line reason. Checked once per
+    Blender session (panels call this on every redraw) and cheaply: ``find_spec`` locates the
+    packages without importing them (torch alone takes about a second to import). ``refresh``
+    checks again (after Install Dependencies); ``deep`` imports everything, as ``core()`` does,
+    which also catches a package that is there but does not load."""
+    global _status
+    if refresh:
+        importlib.invalidate_caches()  # packages written into a folder already on sys.path
+        _status = _UNCHECKED
+    if deep:
+        try:
+            core()
+        except MissingDependencies:
+            pass
+        return _status
+    if _status is _UNCHECKED:
+        missing = [m for m in DEPENDENCIES if not _findable(m)]
+        if missing:
+            _status = _missing("PyTorch" if missing[0] == "torch" else missing[0])
+        elif not _findable(_core_name()):
+            _status = "the DiffGrasp core is missing from the extension: reinstall the extension"
+        else:
+            _status = None
+    return _status
 
 
 def body_folder(c, settings: dict) -> str | None:

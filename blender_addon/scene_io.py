@@ -18,6 +18,7 @@ from . import compat
 Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 COLLECTION = "DiffGrasp"
 MARK = "diffgrasp_generated"  # custom property on everything this add-on creates
+SURFACE_TYPES = frozenset({"MESH", "CURVE", "SURFACE", "META", "FONT", "CURVES"})  # read through their evaluated mesh
 
 
 class SceneError(ValueError):
@@ -49,18 +50,29 @@ def animated_range(ob) -> tuple[int, int] | None:
     return int(math.floor(lo)), int(math.ceil(hi))
 
 
+def target_problem(ob) -> str | None:
+    """Why ``ob`` cannot be the object to grasp (None: it can). The operator's poll() greys the
+    button with this reason; read_object raises it."""
+    if ob is None:
+        return "no object chosen: select the animated object to grasp (or set it in the panel)"
+    if ob.get(MARK):
+        return f"'{ob.name}' is a generated character, not an object to grasp"
+    if ob.type not in SURFACE_TYPES:
+        kind = ob.type.lower().replace("_", " ")
+        article = "an" if kind[0] in "aeiou" else "a"
+        return (f"'{ob.name}' is {article} {kind}, not something with a surface: choose a mesh object "
+                "(curves and text are converted through their evaluated mesh)")
+    return None
+
+
 def read_object(context, ob, frame_start: int, frame_end: int) -> dict:
     """The object's evaluated world pose at every frame of the range (parents, constraints and
     drivers count) and its evaluated mesh in its local frame with its (constant) scale baked in.
     Returns plain arrays: frames (T,), matrices (T, 4, 4) rigid, vertices (V, 3), faces (F, 3),
     fps. Restores the scene's current frame."""
-    if ob is None:
-        raise SceneError("no object chosen: select the animated object to grasp (or set it in the panel)")
-    if ob.type not in {"MESH", "CURVE", "SURFACE", "META", "FONT", "CURVES"}:
-        kind = ob.type.lower().replace("_", " ")
-        article = "an" if kind[0] in "aeiou" else "a"
-        raise SceneError(f"'{ob.name}' is {article} {kind}, not something with a surface: choose a mesh object "
-                         "(curves and text are converted through their evaluated mesh)")
+    problem = target_problem(ob)
+    if problem:
+        raise SceneError(problem)
     if frame_end - frame_start < 1:
         raise SceneError(f"the frame range {frame_start}-{frame_end} is shorter than two frames")
     scene = context.scene
@@ -150,10 +162,11 @@ def build_character(context, result: dict, name: str = "DiffGrasp") -> "bpy.type
     """result (plain arrays from core_bridge.character_data): joint names, parents, rest joints
     (55, 3) and rest vertices (V, 3) in the body's canonical frame, faces, skin weights (V, 55),
     frames (T,), fps, pelvis locations (T, 3) and bone rotations (T, 55, 3, 3) in SMPL-X's local
-    convention, contact (T, 2), metrics. Returns the armature object (the mesh is its child)."""
+    convention, contact (T, 2), metrics; lengths in metres, written in the scene's units (its Unit
+    Scale). Returns the armature object (the mesh is its child)."""
     C = Y_UP_TO_Z_UP
     names, parents = result["joint_names"], result["parents"]
-    J = result["rest_joints"] @ C.T
+    J = result["rest_joints"] @ C.T  # metres
     V = result["rest_vertices"] @ C.T
     coll = bpy.data.collections.get(COLLECTION)
     if coll is None or not coll.get(MARK):
@@ -199,9 +212,9 @@ def _build(context, result, name, coll, made, C, J, V, names, parents):
     rig = bpy.data.objects.new(name, arm)
     made.append(rig)
     rig[MARK] = True
-    unit = metres_per_unit(context.scene)
-    if abs(unit - 1.0) > 1e-9:  # built in metres; the object scale maps metres to scene units
-        rig.scale = (1.0 / unit,) * 3
+    # the scene's Unit Scale goes into the bones, the mesh and the pelvis keys, the objects stay at
+    # scale 1 (in a centimetre scene a 1.7 m character is 170 units tall): k maps metres to units
+    k = 1.0 / metres_per_unit(context.scene)
     # bones need edit mode on the active object: built in the scene's own collection (always in the
     # view layer, even where the user excluded or hid "DiffGrasp"), then moved into "DiffGrasp"
     master = context.scene.collection
@@ -211,11 +224,11 @@ def _build(context, result, name, coll, made, C, J, V, names, parents):
         bpy.ops.object.mode_set(mode="OBJECT")
     vl.objects.active = rig
     bpy.ops.object.mode_set(mode="EDIT")
-    tails = _bone_tails(J, parents)
+    tails = _bone_tails(J, parents) * k  # tail lengths are chosen in metres, then scaled
     ebones = []
     for j, n in enumerate(names):
         b = arm.edit_bones.new(n)
-        b.head, b.tail = J[j].tolist(), tails[j].tolist()
+        b.head, b.tail = (J[j] * k).tolist(), tails[j].tolist()
         b.roll = 0.0
         if parents[j] >= 0:
             b.parent = ebones[parents[j]]
@@ -229,7 +242,7 @@ def _build(context, result, name, coll, made, C, J, V, names, parents):
     # the skinned mesh
     me = bpy.data.meshes.new(name + "_body")
     made.append(me)
-    me.from_pydata(V.tolist(), [], result["faces"].tolist())
+    me.from_pydata((V * k).tolist(), [], result["faces"].tolist())
     me.update()
     body = bpy.data.objects.new(name + "_body", me)
     made.append(body)
@@ -255,7 +268,7 @@ def _build(context, result, name, coll, made, C, J, V, names, parents):
     G[:, 0] = Rl[:, 0] @ C.T
     P = np.einsum("nji,tnjk,nkl->tnil", B, G, B)
     q = _quats(P)  # (T, 55, 4) w, x, y, z with sign continuity
-    loc = np.einsum("ji,tj->ti", B[0], result["pelvis"] - J[0])
+    loc = np.einsum("ji,tj->ti", B[0], result["pelvis"] - J[0]) * k
     frames = result["frames"].astype(np.float64)
     channels = [(f'pose.bones["{names[0]}"].location', i, loc[:, i], names[0]) for i in range(3)]
     for j, n in enumerate(names):

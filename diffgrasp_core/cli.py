@@ -10,6 +10,7 @@ from pathlib import Path
 from .body.model import BodyModelError
 from .checkpoint import CheckpointError
 from .data.clips import DataError
+from .train import TrainError
 from .geometry import GeometryError
 from .guidance import Cancelled
 from .api import RequestError
@@ -399,7 +400,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (BodyModelError, CheckpointError, DataError, GeometryError, RequestError) as e:
+    except (BodyModelError, CheckpointError, DataError, GeometryError, RequestError, TrainError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except (Cancelled, KeyboardInterrupt):  # Esc in Blender, Ctrl-C here: nothing is written

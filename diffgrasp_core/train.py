@@ -26,6 +26,10 @@ from .representation import NormStats
 from .scheduler import DDPMScheduler
 
 
+class TrainError(ValueError):
+    """A training run cannot start as asked; the message says why and what to do."""
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     data: str
@@ -82,6 +86,25 @@ def compute_stats(ds, n: int, seed: int, target=None) -> NormStats:
         objs.append(it["obj"])
         bps.append(it["bps"].reshape(-1, 3)[:: 37])
     return NormStats.compute(torch.cat(motions), torch.cat(objs), torch.cat(bps))
+
+
+INIT_STATS_WINDOWS = 500  # windows measured to widen an --init model's normalisation
+WIDEN = 2.0  # a feature is widened when the data's spread about the model's mean exceeds this many model std
+
+
+def widen_stats(model: NormStats, data: NormStats) -> tuple[NormStats, int]:
+    """The model's normalisation with each motion and object feature's std raised to the data's
+    spread about the model's mean (sqrt(std^2 + shift^2)) where that is more than WIDEN times
+    the model's std; means unchanged (the network's other features keep their meaning). Returns
+    the stats and the number of features widened."""
+    def one(m_mean, m_std, d_mean, d_std):
+        spread = torch.sqrt(d_std ** 2 + (d_mean - m_mean) ** 2)
+        wide = spread > WIDEN * m_std
+        return torch.where(wide, spread, m_std), int(wide.sum())
+
+    ms, nm = one(model.motion_mean, model.motion_std, data.motion_mean, data.motion_std)
+    os_, no = one(model.obj_mean, model.obj_std, data.obj_mean, data.obj_std)
+    return dataclasses.replace(model, motion_std=ms, obj_std=os_), nm + no
 
 
 def _save_ckpt(folder: Path, net, opt, step: int, extra: dict, ema_net=None) -> None:
@@ -147,10 +170,10 @@ def _load_init(cfg: TrainConfig, ds, net_cfg):
 
     init = load_model(cfg.init)
     if init.net.cfg != net_cfg:
-        raise SystemExit(f"error: --init {cfg.init} holds a network with other settings than preset "
+        raise TrainError(f"--init {cfg.init} holds a network with other settings than preset "
                          f"'{cfg.preset}' ({init.net.cfg} vs {net_cfg}); pass the preset it was trained with")
     if tuple(init.basis.shape) != tuple(ds.basis.shape) or not np.allclose(init.basis.numpy(), ds.basis, atol=1e-6):
-        raise SystemExit(f"error: --init {cfg.init} was trained with another BPS basis than this dataset's")
+        raise TrainError(f"--init {cfg.init} was trained with another BPS basis than this dataset's")
     return init
 
 
@@ -173,7 +196,7 @@ def train(cfg: TrainConfig, progress=print) -> Path:
         a = {k: v for k, v in old.items() if k not in keep}
         b = {k: v for k, v in json.loads(json.dumps(cfg.to_dict())).items() if k not in keep}
         if a != b:
-            raise SystemExit(f"error: {out} holds a run with other settings ({cfg_path}); use another --out")
+            raise TrainError(f"{out} holds a run with other settings ({cfg_path}); use another --out")
     else:
         cfg_path.write_text(json.dumps(cfg.to_dict(), indent=1))
     if rank == 0 and ws > 1:
@@ -190,7 +213,7 @@ def train(cfg: TrainConfig, progress=print) -> Path:
         from .baselines import TASKS
 
         if cfg.task not in TASKS:
-            raise SystemExit(f"error: unknown task {cfg.task!r}: use diffgrasp or one of {', '.join(TASKS)}")
+            raise TrainError(f"unknown task {cfg.task!r}: use diffgrasp or one of {', '.join(TASKS)}")
         task = TASKS[cfg.task]
         over.update(motion_dim=task.dim, conditions=task.conditions)
     net_cfg = NetworkConfig.preset(cfg.preset, frames=cfg.window, **over)
@@ -205,7 +228,14 @@ def train(cfg: TrainConfig, progress=print) -> Path:
     init = _load_init(cfg, ds, net_cfg) if cfg.init else None
     stats_file = out / "stats.safetensors"
     if init is not None:
-        stats = init.stats.to("cpu")
+        # the model's normalisation, widened where the new data varies far more than the model's
+        # did (a joint the old data held still would otherwise read as errors of tens of std)
+        t = time.time()
+        data_stats = compute_stats(ds, min(cfg.stats_windows, INIT_STATS_WINDOWS), cfg.seed,
+                                   None if task is None else task.target)
+        stats, widened = widen_stats(init.stats.to("cpu"), data_stats)
+        say(f"normalisation stats of --init, {widened} features widened to this data's spread "
+            f"({min(cfg.stats_windows, INIT_STATS_WINDOWS)} windows, {time.time() - t:.1f} s)")
     elif stats_file.exists():
         stats = NormStats.load(stats_file)
     else:

@@ -114,6 +114,8 @@ R["runs"]["plain24"]["skin_max_err_m"] = skin_check([o for o in bpy.data.objects
                                                     [1, 12, 30, 48])
 track = scene_io.read_object(bpy.context, ob, 1, 48)
 R["runs"]["plain24"]["track_fps"] = track["fps"]
+R["runs"]["plain24"]["head_rest_z"] = float([o for o in bpy.data.objects if o.type == "ARMATURE"][0]
+                                            .data.bones["head"].head_local.z)
 # replace mode: a second run replaces the first character, a third (no replace) adds one
 run("replace", ob, 24, 48, replace=True, seed=1)
 R["runs"]["replace"]["armatures_after_replace"] = len([o for o in bpy.data.objects if o.type == "ARMATURE"])
@@ -121,7 +123,8 @@ run("add", ob, 24, 48, seed=2)
 R["runs"]["add"]["armatures_after_add"] = len([o for o in bpy.data.objects if o.type == "ARMATURE"])
 R["runs"]["add"]["meshes"] = len([o for o in bpy.data.objects if o.get("diffgrasp_generated") and o.type == "MESH"])
 
-# 1b. a scene in centimetres (Unit Scale 0.01): read in metres, the character scaled back
+# 1b. a scene in centimetres (Unit Scale 0.01): read in metres; the character's bones, mesh and
+# keys in centimetres, its objects at scale 1
 s = fresh(24)
 s.unit_settings.scale_length = 0.01
 ob = box(size=8.0, loc=(12.0, -45.0, 84.0))
@@ -130,6 +133,8 @@ npz_cm = out_json + ".cm.npz"
 run("centimetres", ob, 24, 48, export_path=npz_cm)
 rig = [o for o in bpy.data.objects if o.type == "ARMATURE"][0]
 R["runs"]["centimetres"]["rig_scale"] = list(rig.scale)
+R["runs"]["centimetres"]["body_scale"] = list(rig.children[0].scale)
+R["runs"]["centimetres"]["head_rest_z"] = float(rig.data.bones["head"].head_local.z)  # scene units
 R["runs"]["centimetres"]["skin_max_err_m"] = skin_check(rig, npz_cm, [1, 30], unit=0.01)
 R["runs"]["centimetres"]["object_z_m"] = float(np.load(npz_cm)["object_poses"][0, 2, 3])
 
@@ -215,6 +220,73 @@ req = sys.modules[MOD + ".core_bridge"].make_request(core, scene_io.read_object(
 R["fast_options"] = sorted(req.options)
 
 
+# 3c. the panel's button: Generate on the panel's settings (use_panel, the path invoke takes: invoke
+# itself is not called in background mode, there is no event), with the UI's undo push. A new seed
+# each click unless pinned; a second generation refused while one runs; one undo step; no Adjust
+# Last Operation (it would re-run a whole generation)
+def motion_values(rig):
+    return np.array([k.co[1] for fc in scene_io.compat.all_fcurves(rig.animation_data.action)
+                     for k in fc.keyframe_points])
+
+
+s = fresh(24)
+ob = box("Panel")
+lift(ob, 48)
+panel_keys = user_keys(ob)
+st = s.diffgrasp
+st.target, st.seed, st.pin_seed, st.candidates = ob, 5, False, 1
+real_generate = core.api.generate
+nested = {}
+
+
+def generate_while_running(req, **kw):  # a second Generate from inside a running one
+    nested["poll"] = bpy.ops.diffgrasp.generate_grasp.poll()
+    try:
+        bpy.ops.diffgrasp.generate_grasp(object_name="Panel", model=model)
+        nested["call"] = "ran"
+    except RuntimeError as e:
+        nested["call"] = str(e).strip().splitlines()[-1]
+    return real_generate(req, **kw)
+
+
+P = R["panel"] = {}
+core.api.generate = generate_while_running
+bpy.ops.ed.undo_push(message="before DiffGrasp")
+try:
+    P["first"] = sorted(bpy.ops.diffgrasp.generate_grasp("EXEC_DEFAULT", True, use_panel=True, model=model))
+finally:
+    core.api.generate = real_generate
+P["nested"] = nested
+P["redo_panel_offered"] = bpy.ops.ed.undo_redo.poll()  # Adjust Last Operation / Undo-Redo for the last op
+P["poll_after"] = bpy.ops.diffgrasp.generate_grasp.poll()
+P["seed_after_first"], P["last_seed_first"] = st.seed, st.last_seed
+P["second"] = sorted(bpy.ops.diffgrasp.generate_grasp("EXEC_DEFAULT", True, use_panel=True, model=model))
+P["seed_after_second"] = st.seed
+bpy.ops.diffgrasp.pin_last_seed()
+P["pinned"] = [st.seed, st.pin_seed]
+P["third"] = sorted(bpy.ops.diffgrasp.generate_grasp("EXEC_DEFAULT", True, use_panel=True, model=model))
+P["seed_after_pinned"] = st.seed
+rigs = sorted((o for o in bpy.data.objects if o.type == "ARMATURE"), key=lambda o: o.name)
+P["rig_seeds"] = [int(o["diffgrasp_seed"]) for o in rigs]
+vals = [motion_values(o) for o in rigs]
+P["differ_1_2"] = float(np.abs(vals[0] - vals[1]).max())
+P["differ_2_3"] = float(np.abs(vals[1] - vals[2]).max())
+bpy.ops.ed.undo()  # the pinned run goes; the two before it and the user's object stay
+P["rigs_after_undo"] = sorted(o.name for o in bpy.data.objects if o.type == "ARMATURE")
+P["meshes_after_undo"] = len([o for o in bpy.data.objects if o.get("diffgrasp_generated") and o.type == "MESH"])
+P["user_keys_after_undo"] = user_keys(bpy.data.objects["Panel"]) == panel_keys
+st = bpy.context.scene.diffgrasp
+P["seed_after_undo"] = [st.seed, st.pin_seed]
+st.target = None
+bpy.context.view_layer.objects.active = None
+try:
+    bpy.ops.diffgrasp.generate_grasp("EXEC_DEFAULT", True, use_panel=True, model=model)
+    P["failed_run"] = "ran"
+except RuntimeError as e:
+    P["failed_run"] = str(e).strip().splitlines()[-1]
+P["poll_after_failure"] = bpy.ops.diffgrasp.generate_grasp.poll()
+
+
 # 4. bad inputs: a clear error, nothing added
 def bad(label, **kw):
     n0 = len(bpy.data.objects)
@@ -264,6 +336,7 @@ lift(edges, 40)
 bad("no_faces", object_name="EdgesOnly")
 bad("smplx_without_folder", object_name="Short", body="SMPLX")
 R["undo_flag"] = "UNDO" in bpy.types.DIFFGRASP_OT_generate_grasp.bl_options
+R["register_flag"] = "REGISTER" in bpy.types.DIFFGRASP_OT_generate_grasp.bl_options
 with open(out_json, "w") as f:
     json.dump(R, f, indent=1)
 print("DONE")

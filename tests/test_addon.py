@@ -54,7 +54,7 @@ def test_users_data_unchanged_and_fps(checks):
     # parents and constraints: the evaluated world pose is what the core sees
     assert checks["runs"]["parent_track_z"] == pytest.approx([0.84, 1.14], abs=1e-5)
     assert checks["runs"]["constraint_track_z"] == pytest.approx([0.84, 1.10], abs=1e-5)
-    assert checks["undo_flag"]  # the whole result is one undo step (undo itself needs a window)
+    assert checks["undo_flag"] and not checks["register_flag"]  # one undo step, no Adjust Last Operation
 
 
 def test_blender_skinning_equals_the_core(checks):
@@ -62,8 +62,45 @@ def test_blender_skinning_equals_the_core(checks):
     catches axis, unit, rest-pose and frame mistakes."""
     assert checks["runs"]["plain24"]["skin_max_err_m"] < 1e-3
     cm = checks["runs"]["centimetres"]
-    assert cm["skin_max_err_m"] < 1e-3 and cm["rig_scale"] == pytest.approx([100.0] * 3)
-    assert cm["object_z_m"] == pytest.approx(0.84, abs=1e-4)  # read in metres from a centimetre scene
+    assert cm["skin_max_err_m"] < 1e-3 and cm["object_z_m"] == pytest.approx(0.84, abs=1e-4)  # read in metres
+
+
+def test_centimetre_scene_character_at_scale_one(checks):
+    """Unit Scale 0.01: the character's bones, mesh and keys carry the scale (its rest head bone
+    100 times higher, in units, than in a metre scene), the rig and its mesh stay at object scale 1."""
+    cm = checks["runs"]["centimetres"]
+    assert cm["rig_scale"] == pytest.approx([1.0] * 3) and cm["body_scale"] == pytest.approx([1.0] * 3)
+    metres = checks["runs"]["plain24"]["head_rest_z"]
+    assert metres > 0.3 and cm["head_rest_z"] == pytest.approx(100 * metres, rel=1e-4)
+
+
+def test_panel_generate_new_seed_each_click_unless_pinned(checks):
+    """The button (invoke on the panel's settings): seed 5, then 6 (a different motion); Pin This
+    Seed repeats 6 exactly and the seed then stays."""
+    p = checks["panel"]
+    assert p["first"] == p["second"] == p["third"] == ["FINISHED"], p
+    assert p["last_seed_first"] == 5 and p["seed_after_first"] == 6 and p["seed_after_second"] == 7
+    assert p["pinned"] == [6, True] and p["seed_after_pinned"] == 6
+    assert p["rig_seeds"] == [5, 6, 6]
+    assert p["differ_1_2"] > 1e-3  # a new click, a new variation
+    assert p["differ_2_3"] < 1e-6  # the pinned seed repeats it
+
+
+def test_one_generation_at_a_time(checks):
+    """A Generate while one runs is refused by poll() with the reason; the flag clears on success
+    and on failure."""
+    p = checks["panel"]
+    assert p["nested"]["poll"] is False and "being generated" in p["nested"]["call"], p["nested"]
+    assert p["poll_after"] is True
+    assert "no object chosen" in p["failed_run"] and p["poll_after_failure"] is True
+
+
+def test_generation_is_one_undo_step_without_adjust_last_operation(checks):
+    p = checks["panel"]
+    assert p["redo_panel_offered"] is False  # no Adjust Last Operation re-running the generation
+    assert p["rigs_after_undo"] == ["DiffGrasp_Panel", "DiffGrasp_Panel.001"] and p["meshes_after_undo"] == 2
+    assert p["user_keys_after_undo"]
+    assert p["seed_after_undo"] == [7, False]  # the settings as they were after the second run
 
 
 def test_replace_and_add(checks):

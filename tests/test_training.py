@@ -13,7 +13,7 @@ from diffgrasp_core.data.clips import Clip, DataError, read_dataset, resample_cl
 from diffgrasp_core.data.dataset import WindowDataset
 from diffgrasp_core.data.fixture import write_fixture_dataset
 from diffgrasp_core.representation import MOTION_DIM, split_object_condition, unpack_motion
-from diffgrasp_core.train import TrainConfig, train
+from diffgrasp_core.train import TrainConfig, TrainError, train
 
 from .conftest import REPO
 
@@ -111,7 +111,7 @@ def test_training_reduces_the_loss_and_saves_a_loadable_model(fixture_dir, tmp_p
     out = train(_cfg(fixture_dir, tmp_path / "run", steps=175), progress=lambda *a: None)
     log = [json.loads(l) for l in (out / "train_log.jsonl").read_text().splitlines()]
     assert log[-1]["step"] == 175 and json.loads((out / "checkpoint" / "state.json").read_text())["step"] == 175
-    with pytest.raises(SystemExit, match="other settings"):
+    with pytest.raises(TrainError, match="other settings"):
         train(_cfg(fixture_dir, tmp_path / "run", lr=5e-4), progress=lambda *a: None)
     # --init: a new run continues a released model (its weights, stats and step count)
     msgs = []
@@ -121,7 +121,7 @@ def test_training_reduces_the_loss_and_saves_a_loadable_model(fixture_dir, tmp_p
     assert log2[0]["step"] > 175 and log2[-1]["step"] == 180
     assert log2[0]["total"] < 0.5 * log[0]["total"]  # starts where the first run was, not from scratch
     assert torch.equal(load_model(out2).stats.motion_mean, load_model(out).stats.motion_mean)
-    with pytest.raises(SystemExit, match="other settings than preset"):
+    with pytest.raises(TrainError, match="other settings than preset"):
         train(_cfg(fixture_dir, tmp_path / "cont2", steps=180, init=str(out), preset="small"), progress=lambda *a: None)
 
 
@@ -184,3 +184,23 @@ def test_bps_cache_gives_the_same_windows(fixture_dir, tmp_path):
         first, again = b[i]["bps"], b[i]["bps"]  # computed, then read from the cache
         assert torch.allclose(first, a[i]["bps"], atol=1e-3) and torch.allclose(again, first, atol=1e-3)
     assert len(list((tmp_path / "bps").rglob("*.npy"))) == 2
+
+
+def test_widen_stats_keeps_the_models_features_and_widens_a_still_one():
+    """An --init model's normalisation on new data: a feature the model saw still (std at the
+    floor) but the data moves gets the data's spread; the others keep the model's std and mean."""
+    from diffgrasp_core.representation import NormStats
+    from diffgrasp_core.train import widen_stats
+
+    g = torch.Generator().manual_seed(0)
+    old = torch.randn(500, MOTION_DIM, generator=g)
+    old[:, 7] = 0.2
+    new = torch.randn(500, MOTION_DIM, generator=g) * 1.2
+    new[:, 7] = 0.2 + 0.3 * torch.randn(500, generator=g)
+    obj, bps = torch.randn(500, 12, generator=g), torch.randn(100, 3, generator=g)
+    model, data = NormStats.compute(old, obj, bps), NormStats.compute(new, obj, bps)
+    out, n = widen_stats(model, data)
+    assert n == 1 and torch.equal(out.motion_mean, model.motion_mean)
+    assert abs(float(out.motion_std[7]) - 0.3) < 0.05 and float(model.motion_std[7]) <= 1e-3 + 1e-9
+    keep = torch.arange(MOTION_DIM) != 7
+    assert torch.equal(out.motion_std[keep], model.motion_std[keep]) and torch.equal(out.obj_std, model.obj_std)
