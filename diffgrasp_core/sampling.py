@@ -450,6 +450,9 @@ def _hold_ratio(scene: Scene, sds: list, locals_: list) -> float:
     return float(hf["held"][need].mean())
 
 
+SCORE_CHUNK = 512  # frames skinned and measured at once by quick_scores
+
+
 def quick_scores(scene: Scene, res: SampleResult, cancel=None) -> list[dict]:
     """Cheap plausibility per candidate at 15 Hz from the SDF grid (hand vertices, soles):
     penetration p95 (mm), support ratio, held ratio (the hold measure), in-grasp sliding (mm/s),
@@ -471,10 +474,16 @@ def quick_scores(scene: Scene, res: SampleResult, cancel=None) -> list[dict]:
     out = []
     for b in range(C):
         check_cancel(cancel)
+        local, d, low = [], [], []
         with torch.no_grad():
-            v = body(res.rotmats[b], scene.betas[None], res.transl[b], vertices=ids).vertices  # (L, n, 3)
-            local = torch.einsum("tji,tkj->tki", Rt, v - tt[:, None])
-            d = scene.sdf.query(local)  # (L, n)
+            for s in range(0, L, SCORE_CHUNK):  # in parts of the clip: memory bounded for long clips
+                e = min(L, s + SCORE_CHUNK)
+                v = body(res.rotmats[b, s:e], scene.betas[None], res.transl[b, s:e], vertices=ids).vertices
+                lc = torch.einsum("tji,tkj->tki", Rt[s:e], v - tt[s:e, None])
+                d.append(scene.sdf.query(lc))  # (frames, n)
+                local.append(lc[:, :nl + nr])
+                low.append(v[:, nl + nr:, 2].min(1).values)
+        local, d, low = torch.cat(local), torch.cat(d), torch.cat(low)
         hands = [d[:, :nl], d[:, nl:nl + nr]]
         deepest = torch.stack([(-h.min(1).values).clamp_min(0) for h in hands], 1) * 1000
         near = torch.stack([h.min(1).values < 0.02 for h in hands], 1)
@@ -491,10 +500,10 @@ def quick_scores(scene: Scene, res: SampleResult, cancel=None) -> list[dict]:
             if both.any():
                 slide.append((loc[1:] - loc[:-1]).norm(dim=-1)[both])
         sliding = float(torch.cat(slide).mean() * 1000 * FPS) if slide else 0.0
-        floor = float((-v[:, nl + nr:, 2].min(1).values).clamp_min(0).mean() * 1000)
+        floor = float((-low).clamp_min(0).mean() * 1000)
         p95 = float(torch.quantile(pen.float(), 0.95))
-        hold = _hold_ratio(scene, [hands[0].numpy(), hands[1].numpy()],
-                           [local[:, :nl].double().numpy(), local[:, nl:nl + nr].double().numpy()])
+        hold = _hold_ratio(scene, [hands[0].numpy(), hands[1].numpy()],  # float32 views (no copies)
+                           [local[:, :nl].numpy(), local[:, nl:nl + nr].numpy()])
         score = p95 + 50.0 * (1 - support) + 50.0 * (1 - hold) + 0.05 * sliding + floor
         out.append({"penetration_p95_mm": p95, "support_ratio": support, "hold_ratio": hold, "sliding_mm_s": sliding,
                     "floor_mm": floor, "held_left": share[0], "held_right": share[1], "score": score})
