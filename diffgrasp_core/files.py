@@ -9,6 +9,8 @@ import stat
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 
 def input_problem(path: str | os.PathLike) -> str | None:
     """Why ``path`` cannot be read as an input file (a phrase to follow the path), or None."""
@@ -54,10 +56,10 @@ def output_problem(path: str | os.PathLike) -> str | None:
     return None
 
 
-def write_atomic(path: str | os.PathLike, data: bytes, mode: int | None = None) -> Path:
-    """Write ``data`` to ``path`` through a temporary file in its folder renamed on success; on
-    failure the temporary file is removed, ``path`` is left as it was, and the OSError names
-    ``path``. ``mode``: the file's permission bits (default: as a newly created file's)."""
+def write_atomic(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` through a temporary file in its folder renamed on success (with
+    a newly created file's permissions); on failure the temporary file is removed, ``path`` is
+    left as it was, and the OSError names ``path``."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
@@ -67,7 +69,7 @@ def write_atomic(path: str | os.PathLike, data: bytes, mode: int | None = None) 
                 fh.write(data)
                 fh.flush()
                 os.fsync(fh.fileno())
-            os.chmod(tmp, 0o666 & ~_umask() if mode is None else mode)  # mkstemp's 0600 hides it from others
+            os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600 would hide it from other accounts
             os.replace(tmp, p)
         except OSError as e:
             raise OSError(e.errno, f"cannot write {p}: {e.strerror or e}", str(p)) from None
@@ -80,8 +82,6 @@ def write_atomic(path: str | os.PathLike, data: bytes, mode: int | None = None) 
 def npz_bytes(arrays: dict) -> bytes:
     """An .npz archive of ``arrays`` in memory (so a full disk fails in one place, cleanly)."""
     buf = io.BytesIO()
-    import numpy as np
-
     np.savez(buf, **arrays)
     return buf.getvalue()
 
