@@ -146,6 +146,60 @@ class HandCloser:
         moved = not (np.allclose(R, R0) and np.allclose(t, t0))
         return Closure(R, t, fingers, ok, moved, tried)
 
+    def pair_holds(self, anchors, obstacle=None) -> bool:
+        """Do the two hands (anchors [(rel_rot, rel_pos, fingers (15, 3, 3))] left, right) hold the
+        object together, neither sinking deeper than 3 mm into it or the resting surface?"""
+        pts = [self._points(h, np.asarray(r), np.asarray(p), f) for h, (r, p, f) in enumerate(anchors)]
+        if max(self._sinks(p, obstacle) for p in pts) > 0.003:
+            return False
+        return self._holds(0, pts[0], pts[1])[0]
+
+    def close_pair(self, anchors, obstacle=None):
+        """Both palms pressed on opposite sides of the object (a box, a large cylinder carried with
+        two hands): the side each hand is on is read from the line between the two palms; each
+        palm goes onto the surface point of its side nearest to it (or level with it at the
+        middle of that side), fingers along the network's, closed on the surface. Returns two
+        anchors (rel_rot, rel_pos, fingers) that hold together, or None."""
+        from .data.hand import frame_from, place_along_normal
+
+        palms = [np.asarray(r) @ self.hands[h].palm_centre + np.asarray(p) for h, (r, p, _) in enumerate(anchors)]
+        u = palms[1] - palms[0]
+        if np.linalg.norm(u) < 1e-6:
+            return None
+        u /= np.linalg.norm(u)
+        N = self.normal_fn(self.surface)
+        centre = self.surface.mean(0)
+        choices = []
+        for h, sign in ((0, -1.0), (1, 1.0)):
+            facing = np.flatnonzero(N @ (sign * u) > 0.8)  # the side of the object this hand is on
+            if len(facing) == 0:
+                return None
+            S = self.surface[facing]
+            near = facing[np.argmin(np.linalg.norm(S - palms[h], axis=1))]
+            off = S - centre
+            level = facing[np.argmin(np.linalg.norm(off - (off @ u)[:, None] * u, axis=1)
+                                     + np.abs((S - palms[h]) @ np.array([0, 0, 1.0])))]
+            choices.append([near] if near == level else [near, level])
+        for i0 in choices[0]:
+            for i1 in choices[1]:
+                got = []
+                for h, i in ((0, i0), (1, i1)):
+                    hand = self.hands[h]
+                    n_in = -N[i]  # the palm's normal, into the object
+                    f = np.asarray(anchors[h][0]) @ rest_frame(hand.side)[:, 0]
+                    f = f - (f @ n_in) * n_in
+                    if np.linalg.norm(f) < 1e-3:
+                        f = np.cross(n_in, [0, 0, 1.0]) if abs(n_in[2]) < 0.9 else np.array([1.0, 0, 0])
+                    R = frame_from(f, n_in, hand.side)
+                    t = place_along_normal(hand, self.sdf, R, self.surface[i], n_in, clearance=0.002, theta=PRE_SHAPE,
+                                           obstacle=obstacle)
+                    theta = close_fingers(hand, self.sdf, R, t, active_fingers=FINGERS, start=PRE_SHAPE.copy(),
+                                          obstacle=obstacle)
+                    got.append((R, t, self.finger_rotmats(h, theta)))
+                if self.pair_holds(got, obstacle):
+                    return got
+        return None
+
     def _points(self, h: int, R: np.ndarray, t: np.ndarray, fingers: np.ndarray) -> np.ndarray:
         from .rotations import matrix_to_axis_angle
 
@@ -369,7 +423,7 @@ def plan_closer(scene, search: bool = True):
     t = scene.obj_transl.double().numpy()
     moving = moving_frames(R, t)
     planes = resting_planes(R, t, np.asarray(scene.geom.surface_points, np.float64))
-    stats = {"segments": 0, "held": 0, "moved": 0, "tried": 0}
+    stats = {"segments": 0, "held": 0, "moved": 0, "tried": 0, "pairs": 0}
 
     def close(h, a, z, k, rel_rot, rel_pos, fingers, other):
         obstacle = surface_obstacle(R, t, planes, np.arange(a, z + 1))
@@ -394,6 +448,17 @@ def plan_closer(scene, search: bool = True):
                     stats["moved"] += 1
                     return rel_rot, rel_pos, fingers
         c = closer.close(h, rel_rot, rel_pos, obstacle=obstacle, other=other, search=search)
+        if not c.holds and obstacle is not None:
+            # nothing holds above the table (a phone lying flat: every grip reaches under it): a grip
+            # that holds it once it is off the table, held while it moves (before, the hand arrives
+            # and the lock's surface pass keeps the fingers above the table)
+            mv = [f for f in range(a, z + 1) if moving[f]]
+            c2 = closer.close(h, rel_rot, rel_pos, obstacle=None, other=other, search=search) if mv else None
+            if c2 is not None and c2.holds:
+                stats["held"] += 1
+                stats["moved"] += int(c2.moved)
+                stats["tried"] += c.tried + c2.tried
+                return c2.rel_rot, c2.rel_pos, c2.fingers, ("span", mv[0], mv[-1])
         if not c.holds:  # nothing found that holds: the lock takes its own anchor
             stats["tried"] += c.tried
             return None
@@ -402,6 +467,14 @@ def plan_closer(scene, search: bool = True):
         stats["tried"] += c.tried
         return c.rel_rot, c.rel_pos, c.fingers
 
+    def pair(a, z, left, right):
+        obstacle = surface_obstacle(R, t, planes, np.arange(a, z + 1))
+        stats["pairs"] += 1
+        if closer.pair_holds([left, right], obstacle):
+            return "keep"
+        return closer.close_pair([left, right], obstacle)
+
+    close.pair = pair
     close.stats = stats
     close.geom = scene.geom
     close.normal_fn = closer.normal_fn

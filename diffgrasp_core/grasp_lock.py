@@ -139,6 +139,33 @@ def overlap_handovers(held: np.ndarray, need: np.ndarray, settle: int, max_frame
     return out
 
 
+LEAN_REACH = 0.10  # m: how far beyond the arm's length the torso's lean (``lean``) may bring a held wrist
+BRIDGE_FRAMES = 10  # at 15 Hz: a hand does not let go of an object it still holds for under 0.7 s
+
+
+def bridge_gaps(held: np.ndarray, need: np.ndarray, max_gap: int = BRIDGE_FRAMES, both_share: float = 0.5) -> np.ndarray:
+    """held (T, 2) bool -> the same with each hand's short let-gos filled: two holds of one hand
+    separated by at most ``max_gap`` frames become one, as do any two of its holds inside one run
+    of frames that need a hand (``need`` (T,)) in which both hands hold for more than
+    ``both_share`` of it (an object carried with both hands stays in both)."""
+    out = held.copy()
+    runs = segments(need, gap=0, min_len=1)
+    for h in (0, 1):
+        segs = segments(held[:, h], gap=0, min_len=1)
+        for (a1, z1), (a2, z2) in zip(segs, segs[1:]):
+            g0, g1 = z1 + 1, a2 - 1
+            bridge = g1 - g0 + 1 <= max_gap
+            if not bridge:
+                for a, z in runs:
+                    if a <= g0 and g1 <= z:  # the gap lies inside one run that needs a hand
+                        share = held[a:z + 1].mean(0)
+                        bridge = bool((share > both_share).all())
+                        break
+            if bridge:
+                out[g0:g1 + 1, h] = True
+    return out
+
+
 @dataclass
 class LockPlan:
     """Per frame and hand: the lock weight (0 = the motion's own hand, 1 = the anchor) and the
@@ -222,7 +249,7 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
     (``finger_closure.plan_closer``) replaces each segment's anchor hand (fingers (15, 3, 3)) by a
     closed, holding one, (rel_rot, rel_pos, fingers), keeps it ("keep": it holds; ("span", f, g): it
     holds, but only frames f..g are held, e.g. those where the object is off the table the hand
-    would go through),
+    would go through; (rel_rot, rel_pos, fingers, ("span", f, g)): a new hand held in f..g only),
     or finds none that holds (None: the anchor is then the one chosen without preferring holding
     frames); ``other`` is the other
     hand's object-frame vertices at the anchor frame where it is on the object all along, else None."""
@@ -240,17 +267,18 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
         outs, locals_, ds, near = {}, {}, {}, np.zeros((T, 2), bool)
         for h in (0, 1):
             ids = torch.cat([hand_sets[h], contact_ids[h]])
-            outs[h] = body(rotmats.float(), b, transl.float(), vertices=ids)
+            outs[h] = body.forward_in_parts(rotmats.float(), b, transl.float(), vertices=ids)
             locals_[h] = torch.einsum("tji,tkj->tki", Rt, outs[h].vertices - tt[:, None])
             ds[h] = sdf.query(locals_[h])  # (T, n)
             near[:, h] = ds[h][:, :len(hand_sets[h])].min(1).values.numpy() < on_m
         held = near
         if support > 0:  # only a moving object needs a hand (a still one may rest on a higher surface)
             mv = moving_frames(Rt.double().numpy(), tt.double().numpy())
-            held = overlap_handovers(extend_to_support(near, mv, support), mv, ramp + 2, support)
+            held = bridge_gaps(overlap_handovers(extend_to_support(near, mv, support), mv, ramp + 2, support), mv)
         rest = body.rest_joints(b)[0]
         holding = (_holding(body, getattr(close, "normal_fn", None) or grid_normals(sdf), locals_, ds, hand_sets, Rt,
                             getattr(close, "geom", None)) if close is not None else None)
+        st = {}  # per hand with segments: its anchors (wrist rotation, position, fingers per segment)
         for h in (0, 1):
             out, local, d = outs[h], locals_[h], ds[h]
             nh = len(hand_sets[h])
@@ -282,41 +310,49 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
             mask = held[:, h].copy()
             found = anchors(mask)
             if support > 0 and (mask & ~near[:, h]).any():
-                # extended frames the arm cannot reach with the anchor's wrist are not held after all
+                # extended frames the arm cannot reach with the anchor's wrist, even leaning, are not held after all
                 sh_j, el_j, wr_j = CHAINS[h][1:]
                 arm = float((rest[el_j] - rest[sh_j]).norm() + (rest[wr_j] - rest[el_j]).norm())
                 shoulder = out.joints[:, sh_j].double().numpy()
                 for a, z, k, sh in found:
                     target = np.einsum("tij,j->ti", Rt[a:z + 1].double().numpy(), rp[k] + sh) + tt[a:z + 1].double().numpy()
-                    far = np.linalg.norm(target - shoulder[a:z + 1], axis=1) > arm - 0.005
+                    far = np.linalg.norm(target - shoulder[a:z + 1], axis=1) > arm + LEAN_REACH
                     mask[a:z + 1] &= ~(far & ~near[a:z + 1, h])
                 found = anchors(mask)
-            ss = [(a, z) for a, z, _, _ in found]
-            if not ss:
+            if not found:
                 continue
-            centres = [k for _, _, k, _ in found]
-            shifts = [sh for _, _, _, sh in found]
             segs[h] = [(a, z, k) for a, z, k, _ in found]
-            a_rot = np.stack([rr[k] for k in centres])
-            a_pos = np.stack([rp[k] + sh for k, sh in zip(centres, shifts)])
-            a_fing = np.stack([ff[k] for k in centres])
-            if close is not None:
+            st[h] = {"rot": np.stack([rr[k] for _, _, k, _ in found]),
+                     "pos": np.stack([rp[k] + sh for _, _, k, sh in found]),
+                     "fing": np.stack([ff[k] for _, _, k, _ in found]),
+                     "plain": ({(a, z): (k, sh) for a, z, k, sh in anchors(mask, score0)}  # the anchors without the hold bonus
+                               if close is not None else {}),
+                     "rr": rr, "rp": rp, "ff": ff}
+        if close is not None:
+            done = _close_pairs(close, segs, st)
+            for h in st:
                 o = 1 - h
-                plain = {(a, z): (k, sh) for a, z, k, sh in anchors(mask, score0)}  # the anchors without the hold bonus
                 for s_i, (a, z, k) in enumerate(segs[h]):
+                    if (h, s_i) in done:
+                        continue
                     # the other hand counts only where it holds all along (not in a hand-over)
                     both = near[k, o] and near[a:z + 1, o].mean() > 0.9
                     other = locals_[o][k, :len(hand_sets[o])].double().numpy() if both else None
-                    got = close(h, a, z, k, a_rot[s_i], a_pos[s_i], a_fing[s_i], other)
-                    if got is None and (a, z) in plain:  # nothing holds there: the anchor the lock takes without closing
-                        k0, sh0 = plain[(a, z)]
-                        a_rot[s_i], a_pos[s_i], a_fing[s_i] = rr[k0], rp[k0] + sh0, ff[k0]
+                    got = close(h, a, z, k, st[h]["rot"][s_i], st[h]["pos"][s_i], st[h]["fing"][s_i], other)
+                    if got is None and (a, z) in st[h]["plain"]:  # nothing holds there: the anchor the lock takes without closing
+                        k0, sh0 = st[h]["plain"][(a, z)]
+                        st[h]["rot"][s_i], st[h]["pos"][s_i], st[h]["fing"][s_i] = (st[h]["rr"][k0], st[h]["rp"][k0] + sh0,
+                                                                                 st[h]["ff"][k0])
                         segs[h][s_i] = (a, z, k0)
                     elif isinstance(got, tuple) and isinstance(got[0], str):  # ("span", f, g): held as it is in f..g
                         a2, z2 = max(a, int(got[1])), min(z, int(got[2]))
                         segs[h][s_i] = (a2, z2, k) if a2 <= z2 else (a, z, k)
                     elif got is not None and not isinstance(got, str):
-                        a_rot[s_i], a_pos[s_i], a_fing[s_i] = got
+                        st[h]["rot"][s_i], st[h]["pos"][s_i], st[h]["fing"][s_i] = got[:3]
+                        if len(got) == 4:  # a new hand, held only in frames f..g: (rot, pos, fingers, ("span", f, g))
+                            a2, z2 = max(a, int(got[3][1])), min(z, int(got[3][2]))
+                            segs[h][s_i] = (a2, z2, k) if a2 <= z2 else (a, z, k)
+        for h in st:
             ss = [(a, z) for a, z, _ in segs[h]]
             # every frame takes the anchor of its nearest segment; weights 1 inside, ramps outside
             frames = np.arange(T)
@@ -326,10 +362,66 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
             nearest = dist.argmin(1)
             dn = dist[frames, nearest]
             weight[:, h] = np.clip(1 - dn / (ramp + 1), 0, 1)
-            rel_rot[:, h] = a_rot[nearest]
-            rel_pos[:, h] = a_pos[nearest]
-            fingers[:, h] = a_fing[nearest]
+            rel_rot[:, h] = st[h]["rot"][nearest]
+            rel_pos[:, h] = st[h]["pos"][nearest]
+            fingers[:, h] = st[h]["fing"][nearest]
     return LockPlan(weight, rel_rot, rel_pos, fingers, segs, opening_weights(T, segs, ramp, shape_frames))
+
+
+PAIR_OVERLAP = 0.8  # a segment of each hand overlapping by this share of the shorter: held together
+MERGE_COVER = 0.6  # holds of one hand covering this share of one of the other's: merged into one
+
+
+def _merge_partners(segs: dict, st: dict, h: int) -> None:
+    """Hand h's segments that together overlap MERGE_COVER of one segment of the other hand
+    become one (spanning them, with the anchor of the longest): the other hand holds all along,
+    so h lets go only in gaps the lock would otherwise leave between its holds."""
+    o = 1 - h
+    for a0, z0, _ in segs[o]:
+        inside = [i for i, (a, z, _) in enumerate(segs[h]) if min(z, z0) >= max(a, a0)]
+        if len(inside) < 2:
+            continue
+        cover = sum(min(segs[h][i][1], z0) - max(segs[h][i][0], a0) + 1 for i in inside)
+        if cover < MERGE_COVER * (z0 - a0 + 1):
+            continue
+        keep = max(inside, key=lambda i: segs[h][i][1] - segs[h][i][0])
+        merged = (segs[h][inside[0]][0], segs[h][inside[-1]][1], segs[h][keep][2])
+        if segs[h][keep][:2] in st[h]["plain"]:
+            st[h]["plain"][merged[:2]] = st[h]["plain"][segs[h][keep][:2]]
+        rows = [i for i in range(len(segs[h])) if i == keep or i not in inside]
+        for key in ("rot", "pos", "fing"):
+            st[h][key] = st[h][key][rows]
+        segs[h] = [merged if i == keep else segs[h][i] for i in rows]
+
+
+def _close_pairs(close, segs: dict, st: dict) -> set:
+    """Two-handed holds closed together: for each segment of the left hand and one of the right
+    that overlap by PAIR_OVERLAP of the shorter (the hands hold together, not a hand-over),
+    ``close.pair(first, last, left anchor, right anchor)`` (anchors (rot, pos, fingers)) may
+    return "keep" (they hold together as they are), two new anchors, or None (each hand is then
+    closed by itself). Updates ``st``; returns the (hand, segment) pairs settled."""
+    done = set()
+    if not hasattr(close, "pair") or 0 not in st or 1 not in st:
+        return done
+    for h in (1, 0):  # several holds of one hand inside one of the other's: one hold (both carry it)
+        _merge_partners(segs, st, h)
+    for i0, (a0, z0, _) in enumerate(segs[0]):
+        for i1, (a1, z1, _) in enumerate(segs[1]):
+            if (1, i1) in done:
+                continue
+            lap = min(z0, z1) - max(a0, a1) + 1
+            if lap < PAIR_OVERLAP * min(z0 - a0 + 1, z1 - a1 + 1):
+                continue
+            got = close.pair(min(a0, a1), max(z0, z1), *[(st[h]["rot"][i], st[h]["pos"][i], st[h]["fing"][i])
+                                                          for h, i in ((0, i0), (1, i1))])
+            if got is None:
+                continue
+            if not isinstance(got, str):
+                for h, i, g in ((0, i0, got[0]), (1, i1, got[1])):
+                    st[h]["rot"][i], st[h]["pos"][i], st[h]["fing"][i] = g
+            done |= {(0, i0), (1, i1)}
+            break
+    return done
 
 
 def _holding(body, nf, locals_, ds, hand_sets, Rt, geom=None) -> dict:
@@ -340,7 +432,7 @@ def _holding(body, nf, locals_, ds, hand_sets, Rt, geom=None) -> dict:
     from .metrics import hold_frames
 
     labels = hand_parts(body)
-    locs = [locals_[h][:, :len(hand_sets[h])].double().numpy() for h in (0, 1)]
+    locs = [locals_[h][:, :len(hand_sets[h])].numpy() for h in (0, 1)]  # float32 views: no copy of every frame
     sds = [ds[h][:, :len(hand_sets[h])].numpy() for h in (0, 1)]
     if geom is not None:
         from .metrics import exact_near

@@ -255,8 +255,11 @@ def hold_frames(sds, locals_, parts, obj_rot: np.ndarray, normal_fn, contact_m: 
         tt, vv = np.nonzero(c)
         nrm = normal_fn(np.asarray(locals_[h])[tt, vv])  # (N, 3) object frame
         nrm = np.einsum("nij,nj->ni", obj_rot[tt], nrm)  # world
+        # a part's normal is that of the surface it presses on: the nearest vertices weigh most (a pad
+        # on a phone's edge also comes within millimetres of its top face, which it does not press)
+        wv = np.clip(1.0 - np.asarray(sds[h])[tt, vv] / contact_m, 0.05, 1.0)
         p = lab[vv]
-        np.add.at(normals[:, h], (tt, p), nrm)
+        np.add.at(normals[:, h], (tt, p), nrm * wv[:, None])
         touching[tt, h, p] = True
     ln = np.linalg.norm(normals, axis=-1, keepdims=True)
     normals = np.where(ln > 1e-9, normals / np.maximum(ln, 1e-12), 0.0)

@@ -255,3 +255,73 @@ def test_hands_through_a_resting_surface_are_measured():
     V[:, :2, 2] = 0.76
     del mg._hand_sdf  # the hands moved: distances again
     assert resting_surface_depth(mg) == 0.0
+
+
+def test_two_hands_on_a_large_box_are_closed_together(body):
+    """Two hands near the sides of a 30 cm box with their palms facing forward (neither holds,
+    alone or together): the pair closure presses the palms on the two opposite faces, the hold
+    measure calls the pair held (with exact normals), neither hand sinks more than 3 mm."""
+    import trimesh
+
+    from diffgrasp_core.data.hand import rest_frame
+    from diffgrasp_core.finger_closure import HandCloser
+
+    m = trimesh.creation.box((0.3, 0.3, 0.3))
+    m.apply_translation([0, 0, -m.bounds[0][2]])
+    g = _obj(m, "box")
+    closer = HandCloser(body, np.zeros(10), g.sdf_grid(64), g)
+    anchors = []
+    for h, side, y in ((0, "left", 0.19), (1, "right", -0.19)):
+        fdir = np.array([1.0, 0, 0.0])  # fingers forward, palms turned toward the box and down, 4 cm off it
+        n = np.array([0, -np.sign(y), 0.3])
+        n -= (n @ fdir) * fdir
+        n /= np.linalg.norm(n)
+        tdir = np.cross(fdir, n) if side == "right" else np.cross(n, fdir)
+        R = np.stack([fdir, n, tdir], 1) @ rest_frame(side).T
+        anchors.append((R, np.array([-0.1, y, 0.15]), np.tile(np.eye(3), (15, 1, 1))))
+    with torch.no_grad():
+        assert not closer.pair_holds(anchors)
+        got = closer.close_pair(anchors)
+    assert got is not None
+    pts = [closer._points(h, *a) for h, a in enumerate(got)]
+    for p in pts:
+        assert g.exact_sdf(p).min() > -0.003
+    assert _held(body, g, "left", pts[0], other=pts[1])["held"][0]
+    assert not _held(body, g, "left", pts[0])["held"][0]  # one palm alone does not hold it
+    palms = [np.asarray(R) @ closer.hands[h].palm_centre + t for h, (R, t, _) in enumerate(got)]
+    assert palms[0][1] > 0.14 and palms[1][1] < -0.14  # on the faces y = +-0.15
+
+
+def test_a_hand_does_not_let_go_briefly_or_of_an_object_both_hands_carry():
+    from diffgrasp_core.grasp_lock import bridge_gaps
+
+    need = np.zeros(60, bool)
+    need[10:50] = True
+    held = np.zeros((60, 2), bool)
+    held[10:20, 0] = held[26:50, 0] = True  # a 6-frame let-go of the left hand
+    out = bridge_gaps(held, need, max_gap=10)
+    assert out[10:50, 0].all() and not out[:, 1].any()
+    assert np.array_equal(bridge_gaps(held, need, max_gap=5), held)  # longer than allowed, one hand only
+    held[10:50, 1] = True  # the right hand holds all along: both carry it, the left's gap is closed at any length
+    assert bridge_gaps(held, need, max_gap=5)[10:50, 0].all()
+    hand_over = np.zeros((60, 2), bool)
+    hand_over[10:30, 0] = hand_over[28:50, 1] = True
+    assert np.array_equal(bridge_gaps(hand_over, need), hand_over)  # a hand-over stays one
+
+
+def test_pair_segments_merge_the_holds_of_a_hand_inside_the_other_hands():
+    from diffgrasp_core.grasp_lock import _close_pairs
+
+    segs = {0: [(10, 80, 40)], 1: [(10, 30, 20), (45, 80, 60)]}
+    st = {h: {"rot": np.tile(np.eye(3), (len(segs[h]), 1, 1)), "pos": np.arange(len(segs[h]) * 3.0).reshape(-1, 3),
+              "fing": np.tile(np.eye(3), (len(segs[h]), 15, 1, 1)), "plain": {}} for h in (0, 1)}
+    calls = []
+
+    def close():
+        pass
+
+    close.pair = lambda a, z, left, right: calls.append((a, z, right[1].copy())) or "keep"
+    done = _close_pairs(close, segs, st)
+    assert segs[1] == [(10, 80, 60)] and len(st[1]["pos"]) == 1  # the right's two holds are one, the longest's anchor
+    assert np.allclose(st[1]["pos"][0], [3, 4, 5])
+    assert calls == [(10, 80, calls[0][2])] and done == {(0, 0), (1, 0)}
