@@ -368,7 +368,7 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
     return LockPlan(weight, rel_rot, rel_pos, fingers, segs, opening_weights(T, segs, ramp, shape_frames))
 
 
-PAIR_OVERLAP = 0.8  # a segment of each hand overlapping by this share of the shorter: held together
+PAIR_OVERLAP = 0.8  # a segment of each hand overlapping by this share of the longer: held together
 MERGE_COVER = 0.6  # holds of one hand covering this share of one of the other's: merged into one
 
 
@@ -396,7 +396,8 @@ def _merge_partners(segs: dict, st: dict, h: int) -> None:
 
 def _close_pairs(close, segs: dict, st: dict) -> set:
     """Two-handed holds closed together: for each segment of the left hand and one of the right
-    that overlap by PAIR_OVERLAP of the shorter (the hands hold together, not a hand-over),
+    that overlap by PAIR_OVERLAP of the longer (the hands hold together, not a hand-over or a
+    second hand helping for a while),
     ``close.pair(first, last, left anchor, right anchor)`` (anchors (rot, pos, fingers)) may
     return "keep" (they hold together as they are), two new anchors, or None (each hand is then
     closed by itself). Updates ``st``; returns the (hand, segment) pairs settled."""
@@ -410,7 +411,7 @@ def _close_pairs(close, segs: dict, st: dict) -> set:
             if (1, i1) in done:
                 continue
             lap = min(z0, z1) - max(a0, a1) + 1
-            if lap < PAIR_OVERLAP * min(z0 - a0 + 1, z1 - a1 + 1):
+            if lap < PAIR_OVERLAP * max(z0 - a0 + 1, z1 - a1 + 1):  # both hold through most of both
                 continue
             got = close.pair(min(a0, a1), max(z0, z1), *[(st[h]["rot"][i], st[h]["pos"][i], st[h]["fing"][i])
                                                           for h, i in ((0, i0), (1, i1))])

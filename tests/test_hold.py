@@ -325,3 +325,29 @@ def test_pair_segments_merge_the_holds_of_a_hand_inside_the_other_hands():
     assert segs[1] == [(10, 80, 60)] and len(st[1]["pos"]) == 1  # the right's two holds are one, the longest's anchor
     assert np.allclose(st[1]["pos"][0], [3, 4, 5])
     assert calls == [(10, 80, calls[0][2])] and done == {(0, 0), (1, 0)}
+
+
+def test_a_pad_on_an_edge_presses_the_edge_not_the_face_it_nears():
+    """A thin slab pinched at its two edges, each pad also passing 2-4 mm over the top face (as
+    pads on a phone's edges do): the parts' normals are the edges' (the nearest vertices weigh
+    most), so the pinch holds; pads only over the top face do not."""
+    def normal_fn(p):
+        p = np.asarray(p)
+        return np.where((np.abs(p[:, 0]) >= 0.0375 - 1e-9)[:, None], np.sign(p[:, :1]) * [[1.0, 0, 0]], [[0, 0, 1.0]])
+
+    def pad(x_edge):  # 8 vertices on the edge (0-0.5 mm), 8 passing 3.5-4.5 mm over the top face
+        on_edge = np.array([[x_edge, y, z] for y in np.linspace(-0.01, 0.01, 4) for z in (0.003, 0.006)])
+        over_top = np.array([[x_edge - np.sign(x_edge) * dx, y, 0.0125] for dx in (0.002, 0.004)
+                             for y in np.linspace(-0.01, 0.01, 4)])
+        return np.concatenate([on_edge, over_top]), np.r_[np.tile([0.0, 0.0005], 4), np.repeat([0.0035, 0.0045], 4)]
+
+    (pt, dt), (pi, di) = pad(0.0375), pad(-0.0375)
+    lab = np.r_[np.full(16, 1), np.full(16, 2)]  # thumb, index
+
+    def held(pts, d, lab):
+        return hold_frames([d[None], np.ones((1, 0))], [pts[None], np.zeros((1, 0, 3))], [lab, np.zeros(0, int)],
+                           np.eye(3)[None], normal_fn)["held"][0]
+
+    assert held(np.concatenate([pt, pi]), np.concatenate([dt, di]), lab)
+    # the same pads over the top face only: nothing opposes
+    assert not held(np.concatenate([pt[8:], pi[8:]]), np.concatenate([dt[8:], di[8:]]), lab[np.r_[8:16, 24:32]])
