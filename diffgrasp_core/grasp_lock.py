@@ -41,7 +41,8 @@ import torch
 from scipy.ndimage import minimum_filter1d, uniform_filter1d
 
 from .body import smplx_format as fmt
-from .body.model import BodyModel
+from .body.hand_parts import hand_parts
+from .body.model import BodyModel, BodyOutput
 from .data.clips import _slerp
 from .guidance import check_cancel
 from .metrics import grid_normals, moving_frames
@@ -55,6 +56,7 @@ FINGERS = {0: list(fmt.LEFT_HAND_JOINTS), 1: list(fmt.RIGHT_HAND_JOINTS)}
 
 LOCK_CHUNK = 300  # frames the lock solves at once (``lock``)
 LOCK_MARGIN = 30  # frames of context either side of a part
+PLAN_CHUNK = 1024  # frames the plan skins and measures at once
 
 
 def segments(near: np.ndarray, gap: int = 2, min_len: int = 3) -> list[tuple[int, int]]:
@@ -264,29 +266,44 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
     Rt = obj_rot.float()
     tt = obj_transl.float()
     with torch.no_grad():
-        outs, locals_, ds, near = {}, {}, {}, np.zeros((T, 2), bool)
+        nf = (getattr(close, "normal_fn", None) or grid_normals(sdf)) if close is not None else None
+        labels = hand_parts(body) if close is not None else None
+        outs, near = {}, np.zeros((T, 2), bool)
+        deep, fits, holding = np.zeros((T, 2)), np.zeros((T, 2)), (np.zeros((T, 2), bool) if close is not None else None)
         for h in (0, 1):
             ids = torch.cat([hand_sets[h], contact_ids[h]])
-            outs[h] = body.forward_in_parts(rotmats.float(), b, transl.float(), vertices=ids)
-            locals_[h] = torch.einsum("tji,tkj->tki", Rt, outs[h].vertices - tt[:, None])
-            ds[h] = sdf.query(locals_[h])  # (T, n)
-            near[:, h] = ds[h][:, :len(hand_sets[h])].min(1).values.numpy() < on_m
+            nh = len(hand_sets[h])
+            joints, transforms = [], []
+            for s in range(0, T, PLAN_CHUNK):  # skinned and measured in parts: memory bounded for long motions
+                e = min(T, s + PLAN_CHUNK)
+                o = body(rotmats[s:e].float(), b, transl[s:e].float(), vertices=ids)
+                joints.append(o.joints)
+                transforms.append(o.transforms)
+                loc = torch.einsum("tji,tkj->tki", Rt[s:e], o.vertices - tt[s:e, None])
+                d = sdf.query(loc)  # (frames, n)
+                near[s:e, h] = d[:, :nh].min(1).values.numpy() < on_m
+                deep[s:e, h] = (-d[:, :nh].min(1).values).clamp_min(0).numpy()
+                fits[s:e, h] = d[:, nh:].abs().clamp_max(0.02).mean(1).numpy()
+                if holding is not None:
+                    holding[s:e, h] = _holds_alone(h, loc[:, :nh].numpy(), d[:, :nh].numpy(), labels,
+                                                   Rt[s:e].double().numpy(), nf, getattr(close, "geom", None))
+            outs[h] = BodyOutput(joints=torch.cat(joints), vertices=None, transforms=torch.cat(transforms))
+
+        def hand_at(h: int, k: int) -> torch.Tensor:  # hand h's vertices (object frame) at frame k
+            v = body(rotmats[k:k + 1].float(), b, transl[k:k + 1].float(), vertices=hand_sets[h]).vertices[0]
+            return (v - tt[k]) @ Rt[k]
+
         held = near
         if support > 0:  # only a moving object needs a hand (a still one may rest on a higher surface)
             mv = moving_frames(Rt.double().numpy(), tt.double().numpy())
             held = bridge_gaps(overlap_handovers(extend_to_support(near, mv, support), mv, ramp + 2, support), mv)
         rest = body.rest_joints(b)[0]
-        holding = (_holding(body, getattr(close, "normal_fn", None) or grid_normals(sdf), locals_, ds, hand_sets, Rt,
-                            getattr(close, "geom", None)) if close is not None else None)
         st = {}  # per hand with segments: its anchors (wrist rotation, position, fingers per segment)
         for h in (0, 1):
-            out, local, d = outs[h], locals_[h], ds[h]
-            nh = len(hand_sets[h])
-            deepest = (-d[:, :nh].min(1).values).clamp_min(0).numpy()
-            fit = d[:, nh:].abs().clamp_max(0.02).mean(1).numpy()
-            score0 = score = 2 * deepest + fit
+            out = outs[h]
+            score0 = score = 2 * deep[:, h] + fits[:, h]
             if holding is not None:  # frames where this hand holds (alone) anchor first
-                score = score + 1.0 * ~holding[h]
+                score = score + 1.0 * ~holding[:, h]
             rr, rp = _wrist_in_object(out, h, Rt, tt)
             ff = rotmats[:, FINGERS[h]].numpy()
 
@@ -299,9 +316,10 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
                         continue
                     k = a + int(np.argmin(np.where(near[a:z + 1, h], score[a:z + 1], np.inf)))
                     if k not in shift_at:
-                        sh = depenetrate(local[k, :nh], sdf) if depen else np.zeros(3)
+                        local = hand_at(h, k)
+                        sh = depenetrate(local, sdf) if depen else np.zeros(3)
                         if settle_gap is not None:
-                            sh = sh + settle(local[k, :nh] + torch.as_tensor(sh, dtype=torch.float32), sdf,
+                            sh = sh + settle(local + torch.as_tensor(sh, dtype=torch.float32), sdf,
                                              gap=settle_gap, max_shift=on_m)
                         shift_at[k] = sh
                     found.append((a, z, k, shift_at[k]))
@@ -337,7 +355,7 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
                         continue
                     # the other hand counts only where it holds all along (not in a hand-over)
                     both = near[k, o] and near[a:z + 1, o].mean() > 0.9
-                    other = locals_[o][k, :len(hand_sets[o])].double().numpy() if both else None
+                    other = hand_at(o, k).double().numpy() if both else None
                     got = close(h, a, z, k, st[h]["rot"][s_i], st[h]["pos"][s_i], st[h]["fing"][s_i], other)
                     if got is None and (a, z) in st[h]["plain"]:  # nothing holds there: the anchor the lock takes without closing
                         k0, sh0 = st[h]["plain"][(a, z)]
@@ -425,27 +443,21 @@ def _close_pairs(close, segs: dict, st: dict) -> set:
     return done
 
 
-def _holding(body, nf, locals_, ds, hand_sets, Rt, geom=None) -> dict:
-    """{hand: (T,) bool} frames where that hand alone holds the object by the hold measure
-    (``metrics.hold_frames`` with the normals ``nf``). (Not with the other hand's help: an anchor
-    taken in a hand-over, where the two hands hold together, would not hold once the other lets go.)"""
-    from .body.hand_parts import hand_parts
-    from .metrics import hold_frames
+def _holds_alone(h: int, locs: np.ndarray, sds: np.ndarray, labels, R: np.ndarray, nf, geom=None) -> np.ndarray:
+    """(F,) frames where hand h alone holds the object by the hold measure (``metrics.hold_frames``
+    with the normals ``nf``): its object-frame vertices (F, n, 3) and grid distances (F, n), exact
+    near the surface where the object's ``geom`` is given. (Not with the other hand's help: an
+    anchor taken in a hand-over, where the two hands hold together, would not hold once the other
+    lets go.)"""
+    from .metrics import exact_near, hold_frames
 
-    labels = hand_parts(body)
-    locs = [locals_[h][:, :len(hand_sets[h])].numpy() for h in (0, 1)]  # float32 views: no copy of every frame
-    sds = [ds[h][:, :len(hand_sets[h])].numpy() for h in (0, 1)]
     if geom is not None:
-        from .metrics import exact_near
-
-        sds = [exact_near(sds[h], locs[h], geom) for h in (0, 1)]
-    R = Rt.double().numpy()
-    out = {}
-    for h in (0, 1):
-        alone = [sds[0], sds[1]]
-        alone[1 - h] = np.ones_like(alone[1 - h])
-        out[h] = hold_frames(alone, locs, labels, R, nf)["held"]
-    return out
+        sds = exact_near(sds, locs, geom)
+    F = len(R)
+    none = [np.ones((F, len(labels[o]))) for o in (0, 1)]
+    nowhere = [np.zeros((F, len(labels[o]), 3)) for o in (0, 1)]
+    none[h], nowhere[h] = sds, locs
+    return hold_frames(none, nowhere, labels, R, nf)["held"]
 
 
 def _wrist_in_object(out, h: int, R: torch.Tensor, t: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:

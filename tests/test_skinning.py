@@ -101,20 +101,3 @@ def test_bad_shapes_raise(body64):
     with pytest.raises(KeyError, match="unknown vertex set"):
         body64.vertex_set("tail")
 
-
-def test_forward_in_parts_matches_one_forward():
-    import torch
-
-    from diffgrasp_core.body.model import load_body_model
-    from diffgrasp_core.rotations import axis_angle_to_matrix
-
-    body = load_body_model()
-    g = torch.Generator().manual_seed(0)
-    rm = axis_angle_to_matrix(0.3 * torch.randn(37, 55, 3, generator=g))
-    tr = torch.randn(37, 3, generator=g)
-    b = torch.zeros(1, body.num_betas)
-    ids = body.vertex_set("right_hand")
-    whole = body(rm, b, tr, vertices=ids)
-    parts = body.forward_in_parts(rm, b, tr, vertices=ids, chunk=10)
-    for k in ("joints", "vertices", "transforms"):
-        assert torch.allclose(getattr(whole, k), getattr(parts, k), atol=1e-6), k

@@ -262,20 +262,6 @@ class BodyModel(torch.nn.Module):
                 verts = verts + transl[..., None, :]
         return BodyOutput(joints=joints, vertices=verts, transforms=A)
 
-    def forward_in_parts(self, rotmats: torch.Tensor, betas: torch.Tensor, transl: torch.Tensor | None = None,
-                         vertices: str | torch.Tensor | None = None, chunk: int = 1024) -> BodyOutput:
-        """``forward`` of a motion (rotmats (T, 55, 3, 3), betas (1, NB) or (NB,), transl (T, 3)
-        or None) ``chunk`` frames at a time: the same result, with the skinning's per-vertex
-        transforms held for one part only (a long motion's otherwise take gigabytes)."""
-        T = rotmats.shape[0]
-        if T <= chunk:
-            return self(rotmats, betas, transl, vertices=vertices)
-        parts = [self(rotmats[s:s + chunk], betas, None if transl is None else transl[s:s + chunk], vertices=vertices)
-                 for s in range(0, T, chunk)]
-        return BodyOutput(joints=torch.cat([o.joints for o in parts]),
-                          vertices=None if vertices is None else torch.cat([o.vertices for o in parts]),
-                          transforms=torch.cat([o.transforms for o in parts]))
-
     def _skin(self, rotmats, betas, A, idx):
         vt, sd, w = self.v_template, self.shapedirs, self.weights
         if idx is not None:
