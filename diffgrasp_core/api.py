@@ -26,12 +26,11 @@ import torch
 from .body.model import BodyModel, BodyModelError, load_body_model
 from .checkpoint import CheckpointError, LoadedModel, load_model
 from .geometry import GeometryError, ObjectGeometry, SDFGrid, cached_sdf, load_object, object_from_arrays
-from .data.clips import _slerp
 from .files import input_problem, npz_bytes, write_atomic
 from .guidance import check_cancel
 from .metrics import HELD_RATIO_OK, moving_frames
 from .representation import CanonicalFrame, GENDER_INDEX
-from .rotations import (matrix_to_axis_angle, matrix_to_quaternion, quaternion_to_matrix)
+from .rotations import matrix_to_axis_angle, matrix_to_quaternion, quaternion_to_matrix, slerp
 from . import grasp_lock
 from .sampling import FPS, SAMPLERS, BaselineSampler, Sampler, SamplerConfig, Scene, quick_scores
 
@@ -171,7 +170,7 @@ def interpolate_poses(rot: np.ndarray, transl: np.ndarray, src_t: np.ndarray, ds
         w = np.zeros_like(w)
     q = matrix_to_quaternion(torch.as_tensor(rot, dtype=torch.float64))
     ws = torch.as_tensor(w).reshape((-1,) + (1,) * (q.ndim - 1))
-    R = quaternion_to_matrix(_slerp(q[i0], q[i1], ws)).numpy()
+    R = quaternion_to_matrix(slerp(q[i0], q[i1], ws)).numpy()
     wt = w.reshape((-1,) + (1,) * (transl.ndim - 1))
     return R, transl[i0] * (1 - wt) + transl[i1] * wt
 

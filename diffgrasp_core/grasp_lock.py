@@ -43,10 +43,9 @@ from scipy.ndimage import minimum_filter1d, uniform_filter1d
 from .body import smplx_format as fmt
 from .body.hand_parts import hand_parts
 from .body.model import BodyModel, BodyOutput
-from .data.clips import _slerp
 from .guidance import check_cancel
 from .metrics import grid_normals, moving_frames
-from .rotations import axis_angle_to_matrix, matrix_to_quaternion, quaternion_to_matrix
+from .rotations import axis_angle_to_matrix, matrix_to_quaternion, quaternion_to_matrix, slerp
 
 J = fmt.JOINT_INDEX
 CHAINS = {0: (J["left_collar"], J["left_shoulder"], J["left_elbow"], fmt.LEFT_WRIST),
@@ -233,7 +232,7 @@ def _open_fingers(rotmats: torch.Tensor, opening: np.ndarray | None) -> torch.Te
         F0 = matrix_to_quaternion(rm[ft][:, idx])
         F1 = matrix_to_quaternion(torch.as_tensor(open_hand_rotmats(side), dtype=rm.dtype)).expand_as(F0)
         w = torch.as_tensor(opening[f, h], dtype=rm.dtype)[:, None, None]
-        rm[ft[:, None], idx[None]] = quaternion_to_matrix(_slerp(F0, F1, w))
+        rm[ft[:, None], idx[None]] = quaternion_to_matrix(slerp(F0, F1, w))
     return rm
 
 
@@ -588,7 +587,7 @@ def _apply(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: 
             Ps, Pe, Pw = P[f, s], P[f, e], P[f, w]
             # blended targets
             P_t = Pw + wt[:, None] * (P_lock - Pw)
-            q = _slerp(matrix_to_quaternion(Gw), matrix_to_quaternion(G_lock), wt[:, None])
+            q = slerp(matrix_to_quaternion(Gw), matrix_to_quaternion(G_lock), wt[:, None])
             G_t = quaternion_to_matrix(q)
             # 1. the elbow bends so |shoulder -> wrist| = |shoulder -> target|
             v, u = Ps - Pe, Pw - Pe
@@ -620,7 +619,7 @@ def _apply(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: 
             rm[f, w] = Ge2.transpose(1, 2) @ G_t
             F0 = matrix_to_quaternion(rm[f][:, FINGERS[h]])
             F1 = matrix_to_quaternion(torch.as_tensor(lp.fingers[f.numpy(), h], dtype=dt))
-            rm[f[:, None], torch.as_tensor(FINGERS[h])[None]] = quaternion_to_matrix(_slerp(F0, F1, wt[:, None, None]))
+            rm[f[:, None], torch.as_tensor(FINGERS[h])[None]] = quaternion_to_matrix(slerp(F0, F1, wt[:, None, None]))
             targets[h] = (f, P_t)
         if targets:
             Pn = fk(rm, transl).joints.to(dt)

@@ -24,6 +24,20 @@ __all__ = [
 ]
 
 
+def slerp(q0: torch.Tensor, q1: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Spherical interpolation of unit quaternions (..., 4) by w (broadcast), the short way round."""
+    dot = (q0 * q1).sum(-1, keepdim=True)
+    q1 = torch.where(dot < 0, -q1, q1)
+    dot = dot.abs().clamp(max=1.0)
+    theta = torch.acos(dot)
+    s = torch.sin(theta)
+    small = s < 1e-6
+    a = torch.where(small, 1 - w, torch.sin((1 - w) * theta) / torch.where(small, torch.ones_like(s), s))
+    b = torch.where(small, w, torch.sin(w * theta) / torch.where(small, torch.ones_like(s), s))
+    q = a * q0 + b * q1
+    return q / q.norm(dim=-1, keepdim=True)
+
+
 def axis_angle_to_matrix(aa: torch.Tensor) -> torch.Tensor:
     """(..., 3) axis-angle -> (..., 3, 3). Rodrigues' formula, with a Taylor expansion near 0
     so the gradient at the zero rotation is finite and exact."""

@@ -27,8 +27,7 @@ from .geometry import ObjectGeometry, SDFGrid, bps_encode
 from .guidance import GuidanceConfig, GuidanceContext, check_cancel, guide
 from .representation import (MOTION_DIM, TRANSL, WRISTS, CanonicalFrame, identity_condition, object_condition, pack_motion,
                              unpack_motion)
-from .data.clips import _slerp
-from .rotations import matrix_to_quaternion, quaternion_to_matrix
+from .rotations import matrix_to_quaternion, quaternion_to_matrix, slerp
 from .scheduler import DDPMScheduler
 
 FPS = 15.0
@@ -316,7 +315,7 @@ class Sampler:
                     sl_o = slice(s + n_imp, s + n_known)
                     q0 = matrix_to_quaternion(out_rm[b, sl_o])
                     q1 = matrix_to_quaternion(rm_w[n_imp:n_known])
-                    rm_w[n_imp:n_known] = quaternion_to_matrix(_slerp(q0, q1, w[:, None, None]))
+                    rm_w[n_imp:n_known] = quaternion_to_matrix(slerp(q0, q1, w[:, None, None]))
                     tr[n_imp:n_known] = out_tr[b, sl_o] * (1 - w[:, None]) + tr[n_imp:n_known] * w[:, None]
                     kap_w[n_imp:n_known] = out_kappa[b, sl_o] * (1 - w[:, None, None]) + kap_w[n_imp:n_known] * w[:, None, None]
                 new = slice(s + n_imp, s + T)

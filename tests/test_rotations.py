@@ -66,3 +66,19 @@ def test_batched_leading_dims():
     assert m.shape == (2, 3, 4, 3, 3)
     assert torch.allclose(m.reshape(-1, 3, 3), R.axis_angle_to_matrix(aa.reshape(-1, 3)))
     assert R.matrix_to_rot6d(m).shape == (2, 3, 4, 6)
+
+
+def test_slerp_ends_middle_and_the_short_way_round():
+    import math
+
+    import torch
+
+    from diffgrasp_core.rotations import axis_angle_to_quaternion, quaternion_to_axis_angle, slerp
+
+    q0 = axis_angle_to_quaternion(torch.tensor([[0.0, 0.0, 0.0]], dtype=torch.float64))
+    q1 = axis_angle_to_quaternion(torch.tensor([[0.0, 0.0, math.pi / 2]], dtype=torch.float64))
+    w = torch.tensor([[0.0], [0.5], [1.0]], dtype=torch.float64)
+    aa = quaternion_to_axis_angle(slerp(q0.expand(3, 4), q1.expand(3, 4), w))
+    assert torch.allclose(aa[:, 2], torch.tensor([0.0, math.pi / 4, math.pi / 2], dtype=torch.float64), atol=1e-9)
+    mid_neg = quaternion_to_axis_angle(slerp(q0, -q1, torch.tensor([[0.5]], dtype=torch.float64)))  # -q1: the same rotation
+    assert torch.allclose(mid_neg[0, 2], torch.tensor(math.pi / 4, dtype=torch.float64), atol=1e-9)

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..rotations import matrix_to_quaternion, quaternion_to_matrix, axis_angle_to_quaternion, quaternion_to_axis_angle
+from ..rotations import axis_angle_to_quaternion, matrix_to_quaternion, quaternion_to_axis_angle, quaternion_to_matrix, slerp
 
 FORMAT_VERSION = 1
 
@@ -81,19 +81,6 @@ class Clip:
                    d["obj_rot"].astype(np.float32), d["obj_transl"].astype(np.float32), contact, extra)
 
 
-def _slerp(q0: torch.Tensor, q1: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    dot = (q0 * q1).sum(-1, keepdim=True)
-    q1 = torch.where(dot < 0, -q1, q1)
-    dot = dot.abs().clamp(max=1.0)
-    theta = torch.acos(dot)
-    s = torch.sin(theta)
-    small = s < 1e-6
-    a = torch.where(small, 1 - w, torch.sin((1 - w) * theta) / torch.where(small, torch.ones_like(s), s))
-    b = torch.where(small, w, torch.sin(w * theta) / torch.where(small, torch.ones_like(s), s))
-    q = a * q0 + b * q1
-    return q / q.norm(dim=-1, keepdim=True)
-
-
 def resample_clip(clip: Clip, fps: float = 15.0) -> Clip:
     """Resample to ``fps``: positions linearly, rotations by slerp, contacts by nearest frame."""
     if abs(clip.fps - fps) < 1e-6:
@@ -112,7 +99,7 @@ def resample_clip(clip: Clip, fps: float = 15.0) -> Clip:
 
     def slerp_q(q):
         ww = torch.as_tensor(w).reshape((-1,) + (1,) * (q.ndim - 1))
-        return _slerp(q[i0], q[i1], ww)
+        return slerp(q[i0], q[i1], ww)
 
     qp = axis_angle_to_quaternion(torch.as_tensor(clip.poses, dtype=torch.float64))
     poses = quaternion_to_axis_angle(slerp_q(qp)).numpy().astype(np.float32)
