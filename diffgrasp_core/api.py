@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .body import smplx_format as fmt
 from .body.model import BodyModel, BodyModelError, load_body_model
 from .checkpoint import CheckpointError, LoadedModel, load_model
 from .geometry import GeometryError, ObjectGeometry, SDFGrid, cached_sdf, load_object, object_from_arrays
@@ -820,25 +821,28 @@ def motion_geometry(body: BodyModel, poses: np.ndarray, trans: np.ndarray, betas
     if body_every is not None:
         rest = np.setdiff1d(np.arange(body.num_vertices), np.concatenate(hands))[::body_every]
         keep = torch.as_tensor(np.concatenate([*hands, rest]))
-    V, J, low = [], [], []
+    T = len(poses)
+    V = np.empty((T, body.num_vertices if keep is None else len(keep), 3), np.float32)  # filled in place: no
+    J = np.empty((T, fmt.NUM_JOINTS, 3), np.float32)  # second copy of a long motion's vertices
+    low = np.empty(T, np.float32)
     b = torch.as_tensor(betas, dtype=torch.float32)[None]
     with torch.no_grad():
-        for s in range(0, len(poses), 64):
+        for s in range(0, T, 64):
             check_cancel(cancel)
             out = body(axis_angle_to_matrix(torch.as_tensor(poses[s:s + 64], dtype=torch.float32)), b,
                        torch.as_tensor(trans[s:s + 64], dtype=torch.float32), vertices="all")
             v = out.vertices.numpy()
-            low.append(v[:, :, 2].min(1))
-            V.append(v if keep is None else v[:, keep.numpy()])
-            J.append(out.joints.numpy())
+            low[s:s + 64] = v[:, :, 2].min(1)
+            V[s:s + 64] = v if keep is None else v[:, keep.numpy()]
+            J[s:s + 64] = out.joints.numpy()
     if keep is not None:
         nl = len(hands[0])
         hands = (np.arange(nl), np.arange(nl, nl + len(hands[1])))
     from .body.hand_parts import hand_parts
 
-    m = MotionGeometry(np.concatenate(J), np.concatenate(V), hands, geom, np.asarray(obj_rot), np.asarray(obj_transl),
+    m = MotionGeometry(J, V, hands, geom, np.asarray(obj_rot), np.asarray(obj_transl),
                        fps=fps, hand_parts=hand_parts(body), poses=np.asarray(poses).reshape(len(poses), -1, 3),
-                       floor_z=np.concatenate(low))
+                       floor_z=low)
     m.grid = grid
     return m
 

@@ -45,6 +45,9 @@ FOOT_JOINT_IDS = [7, 8, 10, 11]
 CONTACT_MM = 5.0
 
 
+FRAME_CHUNK = 1024  # frames measured at once where a metric is per frame (a long motion's memory)
+
+
 @dataclass
 class MotionGeometry:
     """One motion's geometry for the metrics."""
@@ -77,17 +80,22 @@ class MotionGeometry:
             d[near] = self.obj.exact_sdf(local[near], sign=sign, cancel=self.cancel)
         return d
 
-    def to_object(self, pts: np.ndarray) -> np.ndarray:
-        """World points (T, K, 3) -> object frame."""
-        return np.einsum("tji,tkj->tki", self.obj_rot, pts - self.obj_transl[:, None])
+    def to_object(self, pts: np.ndarray, start: int = 0) -> np.ndarray:
+        """World points (F, K, 3) of frames start..start+F-1 -> object frame."""
+        sl = slice(start, start + len(pts))
+        return np.einsum("tji,tkj->tki", self.obj_rot[sl], pts - self.obj_transl[sl, None])
 
     def hand_sdf(self) -> list[np.ndarray]:
-        """Signed distance of each hand's vertices, [(T, nL), (T, nR)] (cached)."""
+        """Signed distance of each hand's vertices, [(T, nL), (T, nR)] (cached; measured in parts
+        of FRAME_CHUNK frames)."""
         if not hasattr(self, "_hand_sdf"):
             out = []
             for ids in self.hand_ids:
-                local = self.to_object(self.vertices[:, ids])
-                out.append(self.sdf(local.reshape(-1, 3)).reshape(local.shape[:2]))
+                d = np.empty((len(self.vertices), len(ids)))
+                for s in range(0, len(d), FRAME_CHUNK):
+                    local = self.to_object(self.vertices[s:s + FRAME_CHUNK, ids], s)
+                    d[s:s + FRAME_CHUNK] = self.sdf(local.reshape(-1, 3)).reshape(local.shape[:2])
+                out.append(d)
             self._hand_sdf = out
         return self._hand_sdf
 
@@ -172,20 +180,22 @@ def plausibility_metrics(m: MotionGeometry, body_ids_no_hands: np.ndarray | None
     # in-grasp sliding: contact vertices' motion in the object frame between consecutive contact frames
     slides = []
     for ids, d in zip(m.hand_ids, sds):
-        local = m.to_object(m.vertices[:, ids])
         touch = d < CONTACT_MM / 1000
-        both = touch[1:] & touch[:-1]
-        if both.any():
-            disp = np.linalg.norm(local[1:] - local[:-1], axis=-1)[both]
-            slides.append(disp)
+        for s in range(0, max(T - 1, 0), FRAME_CHUNK):  # frame pairs s..e: in parts of a long motion
+            e = min(T - 1, s + FRAME_CHUNK)
+            both = touch[s + 1:e + 1] & touch[s:e]
+            if both.any():
+                local = m.to_object(m.vertices[s:e + 1, ids], s)
+                slides.append(np.linalg.norm(local[1:] - local[:-1], axis=-1)[both])
     sliding = float(np.concatenate(slides).mean() * 1000 * m.fps) if slides else 0.0
     low = m.vertices[:, :, 2].min(1) if m.floor_z is None else m.floor_z
     floor = float(np.maximum(-low, 0).mean() * 1000)
     body_pen = body_pen_max = 0.0
     if body_ids_no_hands is not None and len(body_ids_no_hands):
-        local = m.to_object(m.vertices[:, body_ids_no_hands])
-        d = m.sdf(local.reshape(-1, 3)).reshape(local.shape[:2])
-        depth = np.maximum(-d.min(1), 0)
+        depth = np.zeros(T)
+        for s in range(0, T, FRAME_CHUNK):
+            local = m.to_object(m.vertices[s:s + FRAME_CHUNK, body_ids_no_hands], s)
+            depth[s:s + FRAME_CHUNK] = np.maximum(-m.sdf(local.reshape(-1, 3)).reshape(local.shape[:2]).min(1), 0)
         body_pen, body_pen_max = float(depth.mean() * 1000), float(depth.max() * 1000)
     jerk = 0.0
     if T >= 4:
@@ -354,8 +364,12 @@ def hold_metrics(m: MotionGeometry) -> dict[str, float]:
     over the frames that need a hand (``need_hand_frames``)."""
     if m.hand_parts is None:
         raise ValueError("hold_metrics needs the hands' part labels (MotionGeometry.hand_parts)")
-    locals_ = [m.to_object(m.vertices[:, ids]) for ids in m.hand_ids]
-    hf = hold_frames(m.hand_sdf(), locals_, m.hand_parts, m.obj_rot, exact_normals(m.obj))
+    sds, nf, parts = m.hand_sdf(), exact_normals(m.obj), []
+    for s in range(0, len(m.vertices), FRAME_CHUNK):  # per frame: measured in parts of a long motion
+        sl = slice(s, s + FRAME_CHUNK)
+        parts.append(hold_frames([d[sl] for d in sds], [m.to_object(m.vertices[sl, ids], s) for ids in m.hand_ids],
+                                 m.hand_parts, m.obj_rot[sl], nf))
+    hf = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     need = need_hand_frames(m.obj_rot, m.obj_transl)
     out = hold_summary(hf, need)
     out["hands_through_surface_mm"] = resting_surface_depth(m)
