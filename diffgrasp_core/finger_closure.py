@@ -28,6 +28,7 @@ from .metrics import exact_near, exact_normals, hold_frames
 from .rotations import axis_angle_to_matrix
 
 SURFACE_ALLOW = 0.003  # m: how far below a resting surface's plane a hand vertex may be
+DIAGONAL_TILT = (-1.0, -0.5)  # rad: the diagonal power grip's roll (``data.hand.synthesize_grasp``'s tilt)
 
 
 @dataclass
@@ -354,8 +355,12 @@ class HandCloser:
             kinds = ("power", "top", "pinch")
         obst = None if obstacle is None else (lambda p: obstacle(np.asarray(p) + o))
         rng = np.random.default_rng(0)
-        for kind in kinds:
-            g = synthesize_grasp(self.hands[h], gsdf, extent, kind, a, rng, tries=tries, obstacle=obst)
+        tries_of = [(kind, {}) for kind in kinds]
+        if "power" in kinds:  # then a diagonal power grip (fingers up, the thumb round the front): wider objects
+            tries_of.insert(1, ("power", {"tilt": DIAGONAL_TILT}))
+        for kind, kw in tries_of:
+            g = synthesize_grasp(self.hands[h], gsdf, extent, kind, a, rng, tries=tries, obstacle=obst,
+                                 prefer_hold=True, **kw)
             if g is not None:
                 yield g.R_ow, g.t_ow + o, axis_angle_to_matrix(torch.as_tensor(g.fingers)).numpy()
 

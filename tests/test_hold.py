@@ -163,7 +163,7 @@ def test_grid_normals_agree_with_exact():
     assert (np.einsum("ij,ij->i", n_grid, radial) > 0.95).all()
 
 
-@pytest.mark.parametrize("shape", ["cylinder", "box", "slab", "ring"])
+@pytest.mark.parametrize("shape", ["cylinder", "bottle", "box", "slab", "ring"])
 def test_closure_holds_from_a_wrist_near_the_object(body, shape):
     """From a wrist pose beside the object with the fingers splayed (not holding), the closure
     (with the generator's grasps as its search) ends in a hand that holds by the hold measure,
@@ -176,6 +176,8 @@ def test_closure_holds_from_a_wrist_near_the_object(body, shape):
 
     if shape == "cylinder":
         m = trimesh.creation.cylinder(radius=0.03, height=0.18, sections=40)
+    elif shape == "bottle":  # 7.2 cm across: the plain power grasp's thumb lies beside the palm; the diagonal one holds
+        m = trimesh.creation.cylinder(radius=0.036, height=0.24, sections=48)
     elif shape == "box":
         m = trimesh.creation.box((0.06, 0.08, 0.16))
     elif shape == "slab":

@@ -240,12 +240,14 @@ def holds_alone(hand: HandGeometry, sdf: SDFGrid, pts: np.ndarray, d: np.ndarray
 
 def synthesize_grasp(hand: HandGeometry, sdf: SDFGrid, extent: np.ndarray, kind: str, approach: np.ndarray,
                      rng: np.random.Generator, tries: int = 6, obstacle=None, height: tuple = (0.4, 0.65),
-                     prefer_hold: bool = False) -> Grasp | None:
+                     prefer_hold: bool = False, tilt: tuple = (-0.25, 0.45)) -> Grasp | None:
     """A grasp of ``kind`` ('power', 'top', 'pinch', 'press') for an object standing on z = 0
     with bounding-box ``extent`` (its frame centred in x, y), approached along the horizontal
     unit vector ``approach`` (from the body toward the object, object frame). ``prefer_hold``:
     of the candidates, one that holds by itself (``holds_alone``; not asked of 'press', whose two
-    palms hold together) wins over one that only touches."""
+    palms hold together) wins over one that only touches. ``tilt`` (rad): the range of the power
+    grasp's roll about the palm normal (positive: fingers down; a diagonal grip, fingers up and the
+    thumb round the front, with about -1.0 to -0.4)."""
     up = np.array([0, 0, 1.0])
     best = None
     for _ in range(tries):
@@ -255,7 +257,7 @@ def synthesize_grasp(hand: HandGeometry, sdf: SDFGrid, extent: np.ndarray, kind:
             f = a.copy()
             n = np.cross(up, f) if hand.side == "right" else np.cross(f, up)
             R = frame_from(f, n, hand.side)
-            R = _rot(n, rng.uniform(-0.25, 0.45) * (1 if hand.side == "right" else -1)) @ R  # fingers tilt down
+            R = _rot(n, rng.uniform(*tilt) * (1 if hand.side == "right" else -1)) @ R  # fingers tilt down (> 0) or up
             h = np.clip(rng.uniform(*height) * extent[2], min(0.05, extent[2] * 0.5), max(extent[2] - 0.02, 0.01))
             n = R @ rest_frame(hand.side)[:, 1]
             fdir = R @ rest_frame(hand.side)[:, 0]
