@@ -44,7 +44,7 @@ from .body import smplx_format as fmt
 from .body.hand_parts import hand_parts
 from .body.model import BodyModel, BodyOutput
 from .guidance import check_cancel
-from .metrics import grid_normals, moving_frames
+from .metrics import exact_near, grid_normals, hand_holds_alone, moving_frames
 from .rotations import axis_angle_to_matrix, matrix_to_quaternion, quaternion_to_matrix, slerp
 
 J = fmt.JOINT_INDEX
@@ -283,9 +283,12 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
                 near[s:e, h] = d[:, :nh].min(1).values.numpy() < on_m
                 deep[s:e, h] = (-d[:, :nh].min(1).values).clamp_min(0).numpy()
                 fits[s:e, h] = d[:, nh:].abs().clamp_max(0.02).mean(1).numpy()
-                if holding is not None:
-                    holding[s:e, h] = _holds_alone(h, loc[:, :nh].numpy(), d[:, :nh].numpy(), labels,
-                                                   Rt[s:e].double().numpy(), nf, getattr(close, "geom", None))
+                if holding is not None:  # frames where this hand alone holds (not with the other's help: an
+                    # anchor taken in a hand-over would not hold once the other hand lets go)
+                    dh, lh = d[:, :nh].numpy(), loc[:, :nh].numpy()
+                    if getattr(close, "geom", None) is not None:
+                        dh = exact_near(dh, lh, close.geom)
+                    holding[s:e, h] = hand_holds_alone(h, lh, dh, labels, Rt[s:e].double().numpy(), nf)
             outs[h] = BodyOutput(joints=torch.cat(joints), vertices=None, transforms=torch.cat(transforms))
 
         def hand_at(h: int, k: int) -> torch.Tensor:  # hand h's vertices (object frame) at frame k
@@ -440,23 +443,6 @@ def _close_pairs(close, segs: dict, st: dict) -> set:
             done |= {(0, i0), (1, i1)}
             break
     return done
-
-
-def _holds_alone(h: int, locs: np.ndarray, sds: np.ndarray, labels, R: np.ndarray, nf, geom=None) -> np.ndarray:
-    """(F,) frames where hand h alone holds the object by the hold measure (``metrics.hold_frames``
-    with the normals ``nf``): its object-frame vertices (F, n, 3) and grid distances (F, n), exact
-    near the surface where the object's ``geom`` is given. (Not with the other hand's help: an
-    anchor taken in a hand-over, where the two hands hold together, would not hold once the other
-    lets go.)"""
-    from .metrics import exact_near, hold_frames
-
-    if geom is not None:
-        sds = exact_near(sds, locs, geom)
-    F = len(R)
-    none = [np.ones((F, len(labels[o]))) for o in (0, 1)]
-    nowhere = [np.zeros((F, len(labels[o]), 3)) for o in (0, 1)]
-    none[h], nowhere[h] = sds, locs
-    return hold_frames(none, nowhere, labels, R, nf)["held"]
 
 
 def _wrist_in_object(out, h: int, R: torch.Tensor, t: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:

@@ -282,6 +282,17 @@ def hold_frames(sds, locals_, parts, obj_rot: np.ndarray, normal_fn, contact_m: 
     return {"held": opposed | supported, "touching": touching, "opposed": opposed, "supported": supported}
 
 
+def hand_holds_alone(h: int, locs: np.ndarray, sds: np.ndarray, parts, obj_rot: np.ndarray, normal_fn) -> np.ndarray:
+    """(F,) frames where hand h (0 left, 1 right) holds the object by itself (``hold_frames``
+    with the other hand nowhere): its object-frame vertices (F, n, 3), their signed distances
+    (F, n), both hands' part labels ``parts``, obj_rot (F, 3, 3)."""
+    F = len(obj_rot)
+    sd = [np.ones((F, len(parts[o]))) for o in (0, 1)]
+    loc = [np.zeros((F, len(parts[o]), 3)) for o in (0, 1)]
+    sd[h], loc[h] = sds, locs
+    return hold_frames(sd, loc, parts, obj_rot, normal_fn)["held"]
+
+
 def hold_summary(hf: dict, need: np.ndarray) -> dict[str, float]:
     """The hold measure's numbers from ``hold_frames`` and the frames that need a hand (T,):
     - hold_ratio: share of those frames held (1 when none needs a hand);

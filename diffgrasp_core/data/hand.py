@@ -229,13 +229,10 @@ def holds_alone(hand: HandGeometry, sdf: SDFGrid, pts: np.ndarray, d: np.ndarray
     palmar parts press from opposing sides, or its palm carries it from below)? pts (n, 3) its
     vertices in the object frame (z up), d (n,) their signed distances."""
     from ..body.hand_parts import hand_parts
-    from ..metrics import grid_normals, hold_frames
+    from ..metrics import grid_normals, hand_holds_alone
 
-    lab = hand_parts(hand.body)[0 if hand.side == "left" else 1]
     h = 0 if hand.side == "left" else 1
-    sds, locs, parts = [np.zeros((1, 0))] * 2, [np.zeros((1, 0, 3))] * 2, [np.zeros(0, int)] * 2
-    sds[h], locs[h], parts[h] = d[None], pts[None], lab
-    return bool(hold_frames(sds, locs, parts, np.eye(3)[None], grid_normals(sdf))["held"][0])
+    return bool(hand_holds_alone(h, pts[None], d[None], hand_parts(hand.body), np.eye(3)[None], grid_normals(sdf))[0])
 
 
 def synthesize_grasp(hand: HandGeometry, sdf: SDFGrid, extent: np.ndarray, kind: str, approach: np.ndarray,
