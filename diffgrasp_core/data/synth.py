@@ -279,7 +279,9 @@ def _second_grasp(body, betas, second, prim, first, H, ref, sdf, extent, grasp_c
     hand_a = HandGeometry(body, betas, first)
     va = hand_a.local_aa(torch.as_tensor(prim.fingers, dtype=torch.float32)[None])[0].numpy() @ prim.R_ow.T + prim.t_ow
     tree = cKDTree(va)
-    obstacle = lambda p: tree.query(p)[0] - 0.004  # noqa: E731  (clearance to the first hand's skin)
+    # clearance to the first hand's skin; only ever compared with mm thresholds, so the search
+    # stops at 3 cm (points farther away read 3 cm), which makes the query several times cheaper
+    obstacle = lambda p: np.minimum(tree.query(p, distance_upper_bound=0.03)[0], 0.03) - 0.004  # noqa: E731
     hand_b = HandGeometry(body, betas, second)
     n_a = prim.R_ow @ np.array([0, -1.0, 0])  # the first palm's normal, object frame
     sh = ref["shoulder"][second]
