@@ -11,10 +11,10 @@ import time
 from pathlib import Path
 
 import bpy
-from bpy.props import (BoolProperty, EnumProperty, FloatVectorProperty, IntProperty, PointerProperty,
+from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, PointerProperty,
                        StringProperty)
 
-from . import core_bridge, scene_io
+from . import core_bridge, export, keys, scene_io
 
 SHAPES = {  # presets for the free body's 10 betas (beta0 ~ height, beta1 ~ build; see models/body/README.md)
     "AVERAGE": (0.0,) * 10,
@@ -634,6 +634,110 @@ class DIFFGRASP_OT_install_dependencies(bpy.types.Operator):
         return self._done(rc, self._log, self._target)
 
 
+EXPORT_FORMATS = [("FBX", "FBX (.fbx)", "Autodesk FBX: one take, the character's own animation"),
+                  ("GLB", "glTF Binary (.glb)", "glTF 2.0 in one file, every skin influence kept"),
+                  ("GLTF", "glTF Separate (.gltf + .bin)", "glTF 2.0 as JSON with a binary buffer")]
+EXPORT_EXT = {"FBX": ".fbx", "GLB": ".glb", "GLTF": ".gltf"}
+
+
+def _generated_character(context):
+    """The generated character the active object belongs to, or (None, why not)."""
+    rig = export.character_of(context.active_object)
+    if rig is None or not rig.get(scene_io.MARK):
+        return None, "Select a generated character (its armature or body)"
+    return rig, None
+
+
+class _OnCharacter:
+    """Operators on the active generated character: greyed, with what to select, without one."""
+
+    @classmethod
+    def poll(cls, context):
+        rig, why = _generated_character(context)
+        if why and hasattr(cls, "poll_message_set"):
+            cls.poll_message_set(why)
+        return rig is not None
+
+
+class DIFFGRASP_OT_export_character(_OnCharacter, bpy.types.Operator):
+    """Export the selected generated character (armature, body and contact tracks) to FBX or glTF: its own
+    animation only, as one take on the action's frames; the grasped object and other actions stay out"""
+    bl_idname = "diffgrasp.export_character"
+    bl_label = "Export Character"
+    bl_options = {"REGISTER"}
+
+    filepath: StringProperty(name="File", subtype="FILE_PATH", description="Where to write (.fbx, .glb or .gltf)")
+    file_format: EnumProperty(name="Format", items=EXPORT_FORMATS, default="FBX",
+                              description="File format (the file name's extension follows it)")
+    filter_glob: StringProperty(default="*.fbx;*.glb;*.gltf", options={"HIDDEN"})
+    check_existing: BoolProperty(default=True, options={"HIDDEN"})
+
+    def _with_extension(self, path: str) -> str:
+        p = Path(path)
+        ext = EXPORT_EXT[self.file_format]
+        return str(p.with_suffix(ext) if p.suffix.lower() in export.FORMATS else Path(path + ext))
+
+    def check(self, context):  # the file browser: keep the extension in step with the format
+        new = self._with_extension(self.filepath) if self.filepath else self.filepath
+        changed = new != self.filepath
+        self.filepath = new
+        return changed
+
+    def invoke(self, context, event):
+        rig, _ = _generated_character(context)
+        if not self.filepath:
+            folder = Path(bpy.data.filepath).parent if bpy.data.filepath else Path.home()
+            self.filepath = str(folder / (bpy.path.clean_name(rig.name) + EXPORT_EXT[self.file_format]))
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        rig, why = _generated_character(context)
+        if why:
+            self.report({"ERROR"}, why)
+            return {"CANCELLED"}
+        path = self.filepath
+        if Path(path).suffix.lower() not in export.FORMATS:
+            path = self._with_extension(path)
+        try:
+            out = export.export_character(context, rig, bpy.path.abspath(path))
+        except scene_io.SceneError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"Exported {rig.name} to {out}")
+        return {"FINISHED"}
+
+
+class DIFFGRASP_OT_reduce_keys(_OnCharacter, bpy.types.Operator):
+    """Replace the character's keys on every frame by sparse Bezier keys an animator can edit, every joint
+    within the error below on every frame; the exact action stays in the file"""
+    bl_idname = "diffgrasp.reduce_keys"
+    bl_label = "Reduce Keys"
+    bl_options = {"REGISTER", "UNDO"}  # cheap to redo: Adjust Last Operation changes the bound
+
+    max_error: FloatProperty(name="Max joint error (mm)", default=5.0, min=0.1, max=100.0,
+                             description="No joint of the reduced motion is further than this from the exact "
+                                         "motion on any frame")
+    as_nla: BoolProperty(name="As NLA strip", default=False,
+                         description="Place the reduced action as a strip on a new NLA track (to layer or blend "
+                                     "it with other actions) instead of as the active action")
+
+    def execute(self, context):
+        rig, why = _generated_character(context)
+        if why:
+            self.report({"ERROR"}, why)
+            return {"CANCELLED"}
+        try:
+            r = keys.reduce_keys(context, rig, self.max_error, nla=self.as_nla)
+        except scene_io.SceneError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"{r['keys_after']:,} keys of {r['keys_before']:,} "
+                              f"({100 * r['keys_after'] / max(r['keys_before'], 1):.0f}%), joints within "
+                              f"{r['max_error_mm']:.1f} mm; the exact action '{r['exact']}' is kept")
+        return {"FINISHED"}
+
+
 class DIFFGRASP_PT_panel(bpy.types.Panel):
     bl_label = "DiffGrasp"
     bl_idname = "DIFFGRASP_PT_panel"
@@ -701,6 +805,12 @@ class DIFFGRASP_PT_panel(bpy.types.Panel):
                 row = box.row()
                 row.label(text=f"Seed {s.last_seed}")
                 row.operator(DIFFGRASP_OT_pin_last_seed.bl_idname, icon="PINNED")
+        box = lay.box()
+        rig, why = _generated_character(context)
+        box.label(text=f"Character: {rig.name}" if rig else why, icon="ARMATURE_DATA")
+        row = box.row(align=True)
+        row.operator(DIFFGRASP_OT_reduce_keys.bl_idname, icon="IPO_BEZIER")
+        row.operator(DIFFGRASP_OT_export_character.bl_idname, icon="EXPORT")
 
 
 class DIFFGRASP_OT_pin_last_seed(bpy.types.Operator):
@@ -721,7 +831,8 @@ class DIFFGRASP_OT_pin_last_seed(bpy.types.Operator):
 
 
 classes = (DIFFGRASP_AP_preferences, DiffGraspSettings, DIFFGRASP_OT_generate_grasp,
-           DIFFGRASP_OT_install_dependencies, DIFFGRASP_OT_pin_last_seed, DIFFGRASP_PT_panel)
+           DIFFGRASP_OT_install_dependencies, DIFFGRASP_OT_pin_last_seed, DIFFGRASP_OT_export_character,
+           DIFFGRASP_OT_reduce_keys, DIFFGRASP_PT_panel)
 
 
 def register():

@@ -3,12 +3,15 @@
 
   blender --background scene.blend --python blender_addon/batch.py -- --object Mug --out result.blend \\
       [--render DIR --engine CYCLES --samples 16] [--seed 0 --candidates 1 --quality FAST --hand AUTO]
+      [--reduce-keys 5 [--nla]] [--export character.fbx|.glb|.gltf]
   python blender_addon/batch.py scene.blend --object Mug --out result.blend ...   (bpy as a module)
 
 Loads the scene (if not already loaded by blender), enables the DiffGrasp add-on (the installed
 extension, else this folder), runs Generate Grasp on the object, saves the result to --out
 (never over the input file) and optionally renders the frame range to PNGs. Exit status 1 on
-failure, with the reason on stderr."""
+failure, with the reason on stderr. ``--reduce-keys MM`` replaces the every-frame keys by sparse
+Bezier keys within MM of every joint (the exact action kept); ``--export`` writes the character
+(armature, body, contact tracks: its own animation only, one take) to FBX or glTF."""
 from __future__ import annotations
 
 import argparse
@@ -33,6 +36,10 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--start-empty", default="", help="an Empty pinning the body's start")
     ap.add_argument("--model", default="", help="model folder (default: the bundled model)")
     ap.add_argument("--export-npz", default="", help="also write the motion as an SMPL-X .npz")
+    ap.add_argument("--reduce-keys", type=float, default=0.0, metavar="MM",
+                    help="reduce the keys, every joint within MM mm on every frame (default 0: keys on every frame)")
+    ap.add_argument("--nla", action="store_true", help="with --reduce-keys: place the reduced action as an NLA strip")
+    ap.add_argument("--export", default="", help="also export the character to this .fbx, .glb or .gltf file")
     ap.add_argument("--render", default=None, help="render the frame range to PNGs in this folder")
     ap.add_argument("--engine", default="CYCLES", help="CYCLES, EEVEE or WORKBENCH")
     ap.add_argument("--samples", type=int, default=16, help="Cycles samples")
@@ -72,6 +79,18 @@ def main(argv: list[str] | None = None) -> int:
     if bpy.data.filepath and Path(bpy.data.filepath).resolve() == out:
         print("error: --out is the input file: choose another path (the input is never overwritten)", file=sys.stderr)
         return 1
+    if args.reduce_keys < 0:
+        print(f"error: --reduce-keys must be 0 (off) or a positive error in mm (got {args.reduce_keys})", file=sys.stderr)
+        return 1
+    if args.export:
+        ext = Path(args.export).suffix.lower()
+        if ext not in (".fbx", ".glb", ".gltf"):
+            print(f"error: --export {args.export}: the file name must end in .fbx, .glb or .gltf", file=sys.stderr)
+            return 1
+        if not Path(args.export).resolve().parent.is_dir():
+            print(f"error: --export {args.export}: the folder {Path(args.export).resolve().parent} does not exist",
+                  file=sys.stderr)
+            return 1
     enable_addon()
     if args.object not in bpy.data.objects:
         print(f"error: no object named {args.object!r} in the scene (objects: "
@@ -90,12 +109,28 @@ def main(argv: list[str] | None = None) -> int:
     if "FINISHED" not in res:
         print("error: generation did not finish", file=sys.stderr)
         return 1
+    new = [o for o in bpy.data.objects if o.type == "ARMATURE" and o.get("diffgrasp_generated")
+           and o.as_pointer() not in before]
+    bpy.context.view_layer.objects.active = new[0]
+    try:
+        if args.reduce_keys > 0:
+            bpy.ops.diffgrasp.reduce_keys(max_error=args.reduce_keys, as_nla=args.nla)
+            print(f"keys reduced: joints within {args.reduce_keys:g} mm")
+    except RuntimeError as e:
+        print(f"error: {str(e).strip().splitlines()[-1].removeprefix('Error: ')}", file=sys.stderr)
+        return 1
     out.parent.mkdir(parents=True, exist_ok=True)
     bpy.ops.wm.save_as_mainfile(filepath=str(out), copy=True)
     print(f"saved {out}")
+    if args.export:
+        fmt = {".fbx": "FBX", ".glb": "GLB", ".gltf": "GLTF"}[Path(args.export).suffix.lower()]
+        try:
+            bpy.ops.diffgrasp.export_character(filepath=str(Path(args.export).resolve()), file_format=fmt)
+        except RuntimeError as e:
+            print(f"error: {str(e).strip().splitlines()[-1].removeprefix('Error: ')}", file=sys.stderr)
+            return 1
+        print(f"exported {Path(args.export).resolve()}")
     if args.render:
-        new = [o for o in bpy.data.objects if o.type == "ARMATURE" and o.get("diffgrasp_generated")
-               and o.as_pointer() not in before]
         render(args, bpy, new[0])
     return 0
 
@@ -117,7 +152,10 @@ def render(args, bpy, rig) -> None:
     if scene.render.engine == "CYCLES":
         scene.cycles.samples = args.samples
         scene.cycles.device = "CPU"
-    fr = [int(round(k.co[0])) for k in compat.all_fcurves(rig.animation_data.action)[0].keyframe_points]
+    ad = rig.animation_data  # the action, or the NLA strip --nla placed it in
+    action = ad.action or next(st.action for tr in ad.nla_tracks for st in tr.strips)
+    lo, hi = (int(round(v)) for v in action.frame_range)
+    fr = list(range(lo, hi + 1))
     if scene.camera is None:
         add_camera(bpy, rig)
     folder = Path(args.render)

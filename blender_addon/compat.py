@@ -42,21 +42,32 @@ def _fcurve_maker(ob, action):
 def write_channels(ob, action, frames: np.ndarray, channels, constant=()) -> None:
     """Key every channel on every frame in bulk (keyframe_points.add + foreach_set).
     channels: [(data_path, index, values (T,), group name)]; paths in ``constant`` step."""
+    write_keys(ob, action, [(path, index, frames, values, group, "CONSTANT" if path in constant else "LINEAR")
+                            for path, index, values, group in channels])
+
+
+def write_keys(ob, action, channels) -> None:
+    """Key each channel on its own frames in bulk; channels: [(data_path, index, frames (K,),
+    values (K,), group name, interpolation)] with interpolation 'LINEAR', 'CONSTANT' or 'BEZIER'
+    (automatic clamped handles: smooth, never overshooting a key)."""
     make = _fcurve_maker(ob, action)
-    T = len(frames)
-    co = np.empty(2 * T, dtype=np.float32)
-    co[0::2] = frames
-    for path, index, values, group in channels:
+    for path, index, frames, values, group, interp in channels:
         fc = make(path, index, group)
-        fc.keyframe_points.add(T)
-        co[1::2] = values
+        K = len(frames)
+        co = np.empty(2 * K, dtype=np.float32)
+        co[0::2], co[1::2] = frames, values
+        fc.keyframe_points.add(K)
         fc.keyframe_points.foreach_set("co", co)
-        mode = _INTERP["CONSTANT" if path in constant else "LINEAR"]
-        fc.keyframe_points.foreach_set("interpolation", np.full(T, mode, dtype=np.int32))
+        fc.keyframe_points.foreach_set("interpolation", np.full(K, _INTERP[interp], dtype=np.int32))
+        if interp == "BEZIER":
+            auto = np.full(K, _HANDLE["AUTO_CLAMPED"], dtype=np.int32)
+            fc.keyframe_points.foreach_set("handle_left_type", auto)
+            fc.keyframe_points.foreach_set("handle_right_type", auto)
         fc.update()
 
 
 _INTERP = {e.identifier: e.value for e in bpy.types.Keyframe.bl_rna.properties["interpolation"].enum_items}
+_HANDLE = {e.identifier: e.value for e in bpy.types.Keyframe.bl_rna.properties["handle_left_type"].enum_items}
 
 
 def all_fcurves(action) -> list:

@@ -4,9 +4,11 @@ Installs the extension, keyframes a mug-sized cylinder (rest on a table, lift, c
 30 fps, generates with the bundled model (or MODEL), and measures in Blender itself, per frame
 where the object moves or is lifted: the smallest distance from the evaluated character's hand
 vertices (each hand's and both) to the evaluated object surface, and the deepest hand vertex
-inside it. Then again with the left hand chosen, replacing the first character."""
+inside it. Then again with the left hand chosen, replacing the first character; then that
+character's exports and key reduction (tests/blender_export.py)."""
 import json
 import sys
+from pathlib import Path
 
 import bpy
 import numpy as np
@@ -103,6 +105,11 @@ out = {"result": sorted(res), **summary(rows), "rows": rows}
 res2 = bpy.ops.diffgrasp.generate_grasp(object_name="Cup", model=model, candidates=2, hand="LEFT", replace=True)
 rigs = [o for o in bpy.data.objects if o.type == "ARMATURE"]
 out["left"] = {"result": sorted(res2), "rigs": len(rigs), **summary(measure(rigs[0]))}
+# the character's exports and key reduction (tests/blender_export.py; ends in other scenes)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import blender_export  # noqa: E402
+
+out["export"] = blender_export.run_checks(rigs[0].name, "Cup", Path(out_json).resolve().parent, measure, summary)
 with open(out_json, "w") as fh:
     json.dump(out, fh)
 print("DONE", out["held_share"], out["deepest_cm"], out["left"])

@@ -161,10 +161,11 @@ def test_batch_script_end_to_end(tiny_model, tmp_path):
     out, frames = tmp_path / "result.blend", tmp_path / "frames"
     r = subprocess.run([sys.executable, str(REPO / "blender_addon" / "batch.py"), str(scene), "--object", "Mug",
                         "--out", str(out), "--render", str(frames), "--samples", "4", "--every", "100",
-                        "--model", str(tiny_model), "--hand", "left"], env=env, capture_output=True, text=True,
-                       timeout=600)
+                        "--model", str(tiny_model), "--hand", "left", "--reduce-keys", "5", "--export",
+                        str(tmp_path / "character.glb")], env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     assert out.is_file() and scene.read_bytes() == before  # the input is never overwritten
+    assert "keys reduced" in r.stdout and (tmp_path / "character.glb").stat().st_size > 100_000
     pngs = sorted(frames.glob("*.png"))
     assert len(pngs) == 1
     check = tmp_path / "check.py"
@@ -181,6 +182,11 @@ def test_batch_script_end_to_end(tiny_model, tmp_path):
                          "--out", str(tmp_path / "x.blend"), "--model", str(tiny_model)], env=env,
                         capture_output=True, text=True, timeout=300)
     assert r3.returncode == 1 and "no object named 'Nope'" in r3.stderr and not (tmp_path / "x.blend").exists()
+    # a wrong export name is refused before any work
+    r4 = subprocess.run([sys.executable, str(REPO / "blender_addon" / "batch.py"), str(scene), "--object", "Mug",
+                         "--out", str(tmp_path / "y.blend"), "--model", str(tiny_model), "--export", "char.obj"],
+                        env=env, capture_output=True, text=True, timeout=300)
+    assert r4.returncode == 1 and ".fbx, .glb or .gltf" in r4.stderr and not (tmp_path / "y.blend").exists()
 
 
 def test_demo_writes_npz_gif_and_blend(tiny_model, tmp_path):
@@ -291,3 +297,42 @@ def test_bundled_model_never_sinks_more_than_1cm(bundled_geometry):
     print("deepest hand vertex inside the object (cm):", bundled_geometry["deepest_cm"],
           "held share:", bundled_geometry["held_share"])
     assert bundled_geometry["deepest_cm"] <= 1.0, bundled_geometry["deepest_cm"]
+
+
+def test_export_fbx_and_gltf_reimport_the_same_motion(bundled_geometry):
+    """Export Character: FBX and glTF each re-import (into an empty scene at the same frame rate;
+    FBX with Animation Offset 0) as one armature with one take, every joint within 2 mm of the
+    character on every frame, the grasped object not in the file, and the contacts as two tracks
+    with the character's values on every frame; the scene is left as it was."""
+    e = bundled_geometry["export"]
+    assert e["export_FBX"] == ["FINISHED"] and e["export_GLB"] == ["FINISHED"]
+    assert e["scene_unchanged_by_export"], e["export_state"]
+    assert sum(e["contact_frames"].values()) > 30  # the character holds for part of the clip
+    for fmt in ("FBX", "GLB"):
+        r = e[f"reimport_{fmt}"]
+        assert r["armatures"] == 1 and r["bones_matched"], r
+        assert r["max_err_mm"] <= 2.0, (fmt, r)
+        assert "Cup" not in r["meshes"] and any(m.endswith("_body") for m in r["meshes"]), r
+        assert r["contact_left"] == 0 and r["contact_right"] == 0, r  # frames whose contact value differs
+    assert len(e["reimport_FBX"]["armature_actions"]) == 1, e["reimport_FBX"]
+
+
+def test_export_refuses_with_a_reason(bundled_geometry):
+    e = bundled_geometry["export"]
+    assert "generated character" in e["refused_not_character"], e["refused_not_character"]
+    assert ".fbx, .glb or .gltf" in e["refused_extension"], e["refused_extension"]
+
+
+def test_reduced_keys_are_few_bezier_within_5mm_and_still_hold(bundled_geometry):
+    """Reduce Keys on the bundled model's motion: at most 30% of the keys, Bezier, every joint
+    within 5 mm on every frame (Blender's evaluation), the object still held; the exact action
+    kept, undo brings it back, and the NLA variant plays the same."""
+    e = bundled_geometry["export"]
+    assert e["reduce"] == ["FINISHED"] and e["exact_kept"]
+    assert e["keys_share"] <= 0.30, e["keys_share"]
+    assert e["bezier_share"] == 1.0
+    assert e["reduced_max_err_mm"] <= 5.0, e["reduced_max_err_mm"]
+    assert e["reduced_hold"]["held_share"] >= 0.9, e["reduced_hold"]
+    assert e["undo_max_err_mm"] < 1e-3 and e["undo_action"] != e["reduced_action"]
+    assert e["nla"]["action"] is None and len(e["nla"]["strips"]) == 1, e["nla"]
+    assert e["nla_max_err_mm"] <= 5.0

@@ -232,7 +232,8 @@ def test_manual_range_starts_from_the_scene(panel):
 
 def test_result_box_in_words_with_the_seed(panel):
     labels = _labels(panel["draw_result"])
-    box = labels[labels.index("Last result") + 1:]
+    end = next(i for i, t in enumerate(labels) if t.startswith(("Character:", "Select a generated character")))
+    box = labels[labels.index("Last result") + 1:end]  # up to the character box below it
     assert "Held (firm grip)" in box and "97% of frames" in box
     assert "Hands into the object" in box and "2.3 mm" in box
     assert "Hands sliding on it" in box and "12 mm/s" in box
@@ -241,6 +242,15 @@ def test_result_box_in_words_with_the_seed(panel):
     assert len(box) <= 2 * 10 + 1  # the chosen lines, not every metric the core returns
     assert ["operator", "diffgrasp.pin_last_seed", True] in panel["draw_result"]
     assert panel["pin_result"] == ["FINISHED"] and panel["after_pin"] == [7, True]
+
+
+def test_character_box_offers_reduce_keys_and_export(panel):
+    """Below the result: Reduce Keys and Export for the active character, with what to select
+    when none is (the operators' poll() greys the buttons then)."""
+    log = panel["draw_default"]
+    ops = [e[1] for e in log if e[0] == "operator"]
+    assert "diffgrasp.reduce_keys" in ops and "diffgrasp.export_character" in ops
+    assert "Select a generated character (its armature or body)" in _labels(log)
 
 
 def test_object_picker_lists_only_what_can_be_grasped(panel):
