@@ -14,7 +14,7 @@ import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, PointerProperty,
                        StringProperty)
 
-from . import core_bridge, export, keys, scene_io
+from . import core_bridge, export, keys, retarget, scene_io
 
 SHAPES = {  # presets for the free body's 10 betas (beta0 ~ height, beta1 ~ build; see models/body/README.md)
     "AVERAGE": (0.0,) * 10,
@@ -160,6 +160,13 @@ class DiffGraspSettings(bpy.types.PropertyGroup):
     replace: BoolProperty(name="Replace previous", default=False, description=TIPS["replace"])
     last_metrics: StringProperty(default="")
     last_seed: IntProperty(default=-1)  # the seed of the last result (-1: none yet)
+    rig: PointerProperty(name="Your rig", type=bpy.types.Object,
+                         poll=lambda self, ob: ob.type == "ARMATURE" and not ob.get(scene_io.MARK),
+                         description="Your own armature (Rigify metarig, Mixamo or Unreal mannequin names are "
+                                     "recognised) to receive the character's motion, in a new action")
+    bone_map: PointerProperty(name="Bone map", type=bpy.types.Text,
+                              description="Optional: a text of JSON {SMPL-X joint: your bone} over the recognised "
+                                          "names (Write Bone Map starts one from them)")
 
 
 SEED_LIMIT = 2 ** 31  # Blender's IntProperty is 32-bit
@@ -738,6 +745,76 @@ class DIFFGRASP_OT_reduce_keys(_OnCharacter, bpy.types.Operator):
         return {"FINISHED"}
 
 
+def _map_from_text(text) -> dict | None:
+    return retarget.read_map(text.as_string()) if text is not None else None
+
+
+class DIFFGRASP_OT_retarget(_OnCharacter, bpy.types.Operator):
+    """Put the selected character's motion on your own rig (the panel's Your Rig) in a new action: bones
+    matched by name, rest poses aligned, the hands kept where the character's hands hold the object"""
+    bl_idname = "diffgrasp.retarget"
+    bl_label = "Retarget to Rig"
+    bl_options = {"REGISTER", "UNDO"}
+
+    rig_name: StringProperty(name="Rig", default="",
+                             description="Name of the armature to key (empty: the panel's Your Rig)")
+    bone_map_text: StringProperty(name="Bone map", default="",
+                                  description="Name of a text holding a JSON bone map (empty: the panel's)")
+
+    def execute(self, context):
+        src, why = _generated_character(context)
+        s = context.scene.diffgrasp
+        rig = bpy.data.objects.get(self.rig_name) if self.rig_name else s.rig
+        text = bpy.data.texts.get(self.bone_map_text) if self.bone_map_text else s.bone_map
+        problem = why or (f"no object named '{self.rig_name}'" if self.rig_name and rig is None else None)
+        if self.bone_map_text and text is None:
+            problem = f"no text named '{self.bone_map_text}' for the bone map"
+        if problem:
+            self.report({"ERROR"}, problem)
+            return {"CANCELLED"}
+        try:
+            r = retarget.retarget(context, src, rig, _map_from_text(text))
+        except scene_io.SceneError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        msg = f"{rig.name}: {r['bones']} bones ({r['preset']}), {r['frames']} frames, action '{r['action']}'"
+        if r["constrained_bones"]:
+            self.report({"WARNING"}, msg + f"; constraints on {', '.join(r['constrained_bones'][:4])} override "
+                                           "the keys (turn them off, or bake)")
+        else:
+            self.report({"INFO"}, msg)
+        return {"FINISHED"}
+
+
+class DIFFGRASP_OT_write_bone_map(bpy.types.Operator):
+    """Write the bone map found for Your Rig into a new text (edit it, then pick it as the Bone Map)"""
+    bl_idname = "diffgrasp.write_bone_map"
+    bl_label = "Write Bone Map"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        s = getattr(context.scene, "diffgrasp", None)
+        if s is None or s.rig is None:
+            if hasattr(cls, "poll_message_set"):
+                cls.poll_message_set("Choose Your Rig first")
+            return False
+        return True
+
+    def execute(self, context):
+        import json
+
+        s = context.scene.diffgrasp
+        preset, mp = retarget.detect_map(s.rig)
+        full = {j: mp.get(j, "") for j in sorted(set(retarget.PRESETS["Mixamo"]) | set(mp))}
+        text = bpy.data.texts.new(f"{s.rig.name} bone map")
+        text.write(json.dumps(full, indent=1) + "\n")
+        s.bone_map = text
+        self.report({"INFO"}, f"'{text.name}': {len(mp)} of {len(full)} joints found"
+                              + (f" ({preset} names)" if preset else "") + "; an empty name leaves a joint out")
+        return {"FINISHED"}
+
+
 class DIFFGRASP_PT_panel(bpy.types.Panel):
     bl_label = "DiffGrasp"
     bl_idname = "DIFFGRASP_PT_panel"
@@ -811,6 +888,11 @@ class DIFFGRASP_PT_panel(bpy.types.Panel):
         row = box.row(align=True)
         row.operator(DIFFGRASP_OT_reduce_keys.bl_idname, icon="IPO_BEZIER")
         row.operator(DIFFGRASP_OT_export_character.bl_idname, icon="EXPORT")
+        box.prop(s, "rig")
+        row = box.row(align=True)
+        row.prop(s, "bone_map")
+        row.operator(DIFFGRASP_OT_write_bone_map.bl_idname, text="", icon="TEXT")
+        box.operator(DIFFGRASP_OT_retarget.bl_idname, icon="ARMATURE_DATA")
 
 
 class DIFFGRASP_OT_pin_last_seed(bpy.types.Operator):
@@ -832,7 +914,7 @@ class DIFFGRASP_OT_pin_last_seed(bpy.types.Operator):
 
 classes = (DIFFGRASP_AP_preferences, DiffGraspSettings, DIFFGRASP_OT_generate_grasp,
            DIFFGRASP_OT_install_dependencies, DIFFGRASP_OT_pin_last_seed, DIFFGRASP_OT_export_character,
-           DIFFGRASP_OT_reduce_keys, DIFFGRASP_PT_panel)
+           DIFFGRASP_OT_reduce_keys, DIFFGRASP_OT_retarget, DIFFGRASP_OT_write_bone_map, DIFFGRASP_PT_panel)
 
 
 def register():

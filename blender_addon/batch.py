@@ -3,7 +3,7 @@
 
   blender --background scene.blend --python blender_addon/batch.py -- --object Mug --out result.blend \\
       [--render DIR --engine CYCLES --samples 16] [--seed 0 --candidates 1 --quality FAST --hand AUTO]
-      [--reduce-keys 5 [--nla]] [--export character.fbx|.glb|.gltf]
+      [--reduce-keys 5 [--nla]] [--export character.fbx|.glb|.gltf] [--target-rig Armature [--bone-map map.json]]
   python blender_addon/batch.py scene.blend --object Mug --out result.blend ...   (bpy as a module)
 
 Loads the scene (if not already loaded by blender), enables the DiffGrasp add-on (the installed
@@ -11,7 +11,8 @@ extension, else this folder), runs Generate Grasp on the object, saves the resul
 (never over the input file) and optionally renders the frame range to PNGs. Exit status 1 on
 failure, with the reason on stderr. ``--reduce-keys MM`` replaces the every-frame keys by sparse
 Bezier keys within MM of every joint (the exact action kept); ``--export`` writes the character
-(armature, body, contact tracks: its own animation only, one take) to FBX or glTF."""
+(armature, body, contact tracks: its own animation only, one take) to FBX or glTF;
+``--target-rig`` retargets the motion onto an armature of the scene (a new action on it)."""
 from __future__ import annotations
 
 import argparse
@@ -39,6 +40,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--reduce-keys", type=float, default=0.0, metavar="MM",
                     help="reduce the keys, every joint within MM mm on every frame (default 0: keys on every frame)")
     ap.add_argument("--nla", action="store_true", help="with --reduce-keys: place the reduced action as an NLA strip")
+    ap.add_argument("--target-rig", default="", help="also key this armature of the scene with the motion (retarget)")
+    ap.add_argument("--bone-map", default="", help="with --target-rig: a JSON file {SMPL-X joint: bone} over the "
+                                                   "recognised names")
     ap.add_argument("--export", default="", help="also export the character to this .fbx, .glb or .gltf file")
     ap.add_argument("--render", default=None, help="render the frame range to PNGs in this folder")
     ap.add_argument("--engine", default="CYCLES", help="CYCLES, EEVEE or WORKBENCH")
@@ -91,6 +95,20 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: --export {args.export}: the folder {Path(args.export).resolve().parent} does not exist",
                   file=sys.stderr)
             return 1
+    user_map = None
+    if args.bone_map:
+        if not args.target_rig:
+            print("error: --bone-map needs --target-rig", file=sys.stderr)
+            return 1
+        try:
+            user_map = Path(args.bone_map).read_text()
+        except OSError as e:
+            print(f"error: --bone-map {args.bone_map}: {e.strerror}", file=sys.stderr)
+            return 1
+    if args.target_rig and (args.target_rig not in bpy.data.objects or bpy.data.objects[args.target_rig].type != "ARMATURE"):
+        print(f"error: --target-rig: no armature named {args.target_rig!r} in the scene (armatures: "
+              f"{', '.join(o.name for o in bpy.data.objects if o.type == 'ARMATURE') or 'none'})", file=sys.stderr)
+        return 1
     enable_addon()
     if args.object not in bpy.data.objects:
         print(f"error: no object named {args.object!r} in the scene (objects: "
@@ -113,6 +131,14 @@ def main(argv: list[str] | None = None) -> int:
            and o.as_pointer() not in before]
     bpy.context.view_layer.objects.active = new[0]
     try:
+        if args.target_rig:
+            text = ""
+            if user_map is not None:
+                t = bpy.data.texts.new("diffgrasp bone map")
+                t.write(user_map)
+                text = t.name
+            bpy.ops.diffgrasp.retarget(rig_name=args.target_rig, bone_map_text=text)
+            print(f"retargeted onto {args.target_rig}")
         if args.reduce_keys > 0:
             bpy.ops.diffgrasp.reduce_keys(max_error=args.reduce_keys, as_nla=args.nla)
             print(f"keys reduced: joints within {args.reduce_keys:g} mm")

@@ -12,28 +12,15 @@ largest error is keyed again on that joint's chain, and the check repeats. Stepp
 one is assigned in its place, or placed as an NLA strip."""
 from __future__ import annotations
 
-import re
-
 import bpy
 import numpy as np
 
 from . import compat
+from .rig_motion import armature_channels, channel_pose
 from .scene_io import SceneError, metres_per_unit
 
-BONE_PATH = re.compile(r'^pose\.bones\["(.+)"\]\.(rotation_quaternion|location)$')
 ROT_TOL, LOC_TOL = 1e-3, 2e-4  # first-pass tolerances: quaternion component, metres
 ROUNDS = 6  # rounds keying each joint's worst frame; then every over-bound frame and its neighbours
-
-
-def _dense(fc, frames: np.ndarray) -> np.ndarray:
-    """The curve's value on every frame (its keys where it has one on every frame)."""
-    n = len(fc.keyframe_points)
-    if n == len(frames):
-        co = np.empty(2 * n, dtype=np.float32)
-        fc.keyframe_points.foreach_get("co", co)
-        if np.array_equal(np.round(co[0::2]), frames):
-            return co[1::2].astype(np.float64)
-    return np.array([fc.evaluate(float(f)) for f in frames])
 
 
 def rdp(values: np.ndarray, tol: float) -> np.ndarray:
@@ -64,83 +51,6 @@ def _changes(values: np.ndarray) -> np.ndarray:
     return np.concatenate([[0], np.nonzero(np.abs(np.diff(values)) > 1e-9)[0] + 1])
 
 
-class _Rig:
-    """Forward kinematics of an armature's bones from rotation (quaternion) and location channels."""
-
-    def __init__(self, rig):
-        bones = rig.data.bones
-        self.names = [b.name for b in bones]
-        idx = {n: i for i, n in enumerate(self.names)}
-        self.parents = [idx[b.parent.name] if b.parent else -1 for b in bones]
-        B = np.stack([np.array(b.matrix_local, dtype=np.float64) for b in bones])
-        self.rel = B.copy()  # parent rest^-1 @ rest (the root: its rest)
-        for j, p in enumerate(self.parents):
-            if p >= 0:
-                self.rel[j] = np.linalg.inv(B[p]) @ B[j]
-        self.world = np.array(rig.matrix_world, dtype=np.float64)
-        depth = [len(self.chain(j)) for j in range(len(self.names))]
-        self.order = sorted(range(len(self.names)), key=depth.__getitem__)  # parents before children
-
-    def heads(self, quat: np.ndarray, loc: np.ndarray) -> np.ndarray:
-        """quat (T, N, 4) w x y z, loc (T, N, 3) -> (T, N, 3) bone heads in the world."""
-        T, N = quat.shape[:2]
-        q = quat / np.maximum(np.linalg.norm(quat, axis=-1, keepdims=True), 1e-12)
-        w, x, y, z = np.moveaxis(q, -1, 0)
-        basis = np.zeros((T, N, 4, 4))
-        basis[..., 0, 0] = 1 - 2 * (y * y + z * z)
-        basis[..., 0, 1] = 2 * (x * y - w * z)
-        basis[..., 0, 2] = 2 * (x * z + w * y)
-        basis[..., 1, 0] = 2 * (x * y + w * z)
-        basis[..., 1, 1] = 1 - 2 * (x * x + z * z)
-        basis[..., 1, 2] = 2 * (y * z - w * x)
-        basis[..., 2, 0] = 2 * (x * z - w * y)
-        basis[..., 2, 1] = 2 * (y * z + w * x)
-        basis[..., 2, 2] = 1 - 2 * (x * x + y * y)
-        basis[..., :3, 3] = loc
-        basis[..., 3, 3] = 1
-        M = np.zeros_like(basis)
-        for j in self.order:
-            p = self.parents[j]
-            M[:, j] = (self.rel[j] @ basis[:, j]) if p < 0 else M[:, p] @ self.rel[j] @ basis[:, j]
-        return np.einsum("ij,tnj->tni", self.world[:3, :3], M[..., :3, 3]) + self.world[:3, 3]
-
-    def chain(self, j: int) -> list[int]:
-        out = []
-        while j >= 0:
-            out.append(j)
-            j = self.parents[j]
-        return out
-
-
-def _channels(rig, action, frames):
-    """[(fcurve, dense values, bone index or None, kind)] for every F-curve of the action."""
-    fk = _Rig(rig)
-    idx = {n: i for i, n in enumerate(fk.names)}
-    out = []
-    for fc in compat.all_fcurves(action):
-        m = BONE_PATH.match(fc.data_path)
-        bone = idx.get(m.group(1)) if m else None
-        kind = m.group(2) if m and bone is not None else "other"
-        if kind == "rotation_quaternion" and rig.pose.bones[fk.names[bone]].rotation_mode != "QUATERNION":
-            kind = "other"
-        stepped = len(fc.keyframe_points) > 0 and all(k.interpolation == "CONSTANT" for k in fc.keyframe_points)
-        out.append((fc, _dense(fc, frames), bone, "stepped" if stepped else kind))
-    return fk, out
-
-
-def _pose(fk, chans, values, frames) -> tuple[np.ndarray, np.ndarray]:
-    T, N = len(frames), len(fk.names)
-    quat = np.zeros((T, N, 4))
-    quat[..., 0] = 1.0
-    loc = np.zeros((T, N, 3))
-    for (fc, _, bone, kind), v in zip(chans, values):
-        if kind == "rotation_quaternion":
-            quat[:, bone, fc.array_index] = v
-        elif kind == "location":
-            loc[:, bone, fc.array_index] = v
-    return quat, loc
-
-
 def reduce_keys(context, rig, max_error_mm: float = 5.0, nla: bool = False) -> dict:
     """Replace ``rig``'s action (keyed on every frame) by a sparse Bezier one whose joints stay
     within ``max_error_mm`` of the exact ones on every frame. The exact action is kept in the file
@@ -156,11 +66,11 @@ def reduce_keys(context, rig, max_error_mm: float = 5.0, nla: bool = False) -> d
     frames = np.arange(lo, hi + 1)
     unit = metres_per_unit(context.scene)  # metres per scene unit
     bound = max_error_mm / 1000.0 / unit
-    fk, chans = _channels(rig, exact, frames)
+    fk, chans = armature_channels(rig, exact, frames)
     if not chans:
         raise SceneError(f"the action {exact.name!r} has no F-curves")
     keys_before = sum(len(c[0].keyframe_points) for c in chans)
-    target = fk.heads(*_pose(fk, chans, [c[1] for c in chans], frames))
+    target = fk.heads(*channel_pose(fk, chans, [c[1] for c in chans], frames))
     keep = []
     for fc, v, bone, kind in chans:
         if kind == "stepped":
@@ -180,7 +90,7 @@ def reduce_keys(context, rig, max_error_mm: float = 5.0, nla: bool = False) -> d
         new = {(fc.data_path, fc.array_index): fc for fc in compat.all_fcurves(reduced)}
         vals = [np.array([new[(fc.data_path, fc.array_index)].evaluate(float(f)) for f in frames])
                 for fc, *_ in chans]
-        err = np.linalg.norm(fk.heads(*_pose(fk, chans, vals, frames)) - target, axis=-1)  # (T, N) units
+        err = np.linalg.norm(fk.heads(*channel_pose(fk, chans, vals, frames)) - target, axis=-1)  # (T, N) units
         bad = err > bound
         if not bad.any():
             break

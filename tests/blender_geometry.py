@@ -40,27 +40,34 @@ nl = len(body.vertex_set("left_hand"))
 hands = np.concatenate([body.vertex_set("left_hand").numpy(), body.vertex_set("right_hand").numpy()])
 
 
+def object_tree():
+    """The cup's evaluated surface at the current frame (world), and its matrix."""
+    oe = ob.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    me = oe.to_mesh()
+    M = oe.matrix_world.copy()
+    tree = BVHTree.FromPolygons([M @ v.co for v in me.vertices], [tuple(p.vertices) for p in me.polygons])
+    oe.to_mesh_clear()
+    return tree, M
+
+
+def hand_vertices(rig):
+    """The evaluated character's hand vertices at the current frame (world; left hand first)."""
+    be = rig.children[0].evaluated_get(bpy.context.evaluated_depsgraph_get())
+    bm = be.to_mesh()
+    co = np.zeros(len(bm.vertices) * 3)
+    bm.vertices.foreach_get("co", co)
+    BM = np.array(be.matrix_world)
+    be.to_mesh_clear()
+    return co.reshape(-1, 3)[hands] @ BM[:3, :3].T + BM[:3, 3]
+
+
 def measure(rig):
-    body_ob = rig.children[0]
     rows = []
     prev = None
     for f in range(1, 121):
         s.frame_set(f)
-        dg = bpy.context.evaluated_depsgraph_get()
-        oe = ob.evaluated_get(dg)
-        me = oe.to_mesh()
-        M = oe.matrix_world.copy()
-        verts = [M @ v.co for v in me.vertices]
-        polys = [tuple(p.vertices) for p in me.polygons]
-        oe.to_mesh_clear()
-        tree = BVHTree.FromPolygons(verts, polys)
-        be = body_ob.evaluated_get(dg)
-        bm = be.to_mesh()
-        co = np.zeros(len(bm.vertices) * 3)
-        bm.vertices.foreach_get("co", co)
-        BM = np.array(be.matrix_world)
-        be.to_mesh_clear()
-        hv = co.reshape(-1, 3)[hands] @ BM[:3, :3].T + BM[:3, 3]
+        tree, M = object_tree()
+        hv = hand_vertices(rig)
         near, deep = [1e9, 1e9], 0.0
         up = Vector((0.0, 0.0, 1.0))
         for i, p in enumerate(hv):
@@ -109,6 +116,17 @@ out["left"] = {"result": sorted(res2), "rigs": len(rigs), **summary(measure(rigs
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import blender_export  # noqa: E402
 
+def hand_point(frame):
+    """The side and world point of the source's hand vertex nearest the cup at ``frame``."""
+    s.frame_set(frame)
+    tree, _ = object_tree()
+    hv = hand_vertices(rigs[0])
+    i = int(np.argmin([tree.find_nearest(Vector(p))[3] for p in hv]))
+    return ("left" if i < nl else "right"), Vector(hv[i])
+
+
+need = [r["frame"] for r in measure(rigs[0]) if r["moving"] or r["lifted"]]
+out["retarget"] = blender_export.retarget_checks(rigs[0].name, need, hand_point, object_tree)
 out["export"] = blender_export.run_checks(rigs[0].name, "Cup", Path(out_json).resolve().parent, measure, summary)
 with open(out_json, "w") as fh:
     json.dump(out, fh)

@@ -336,3 +336,18 @@ def test_reduced_keys_are_few_bezier_within_5mm_and_still_hold(bundled_geometry)
     assert e["undo_max_err_mm"] < 1e-3 and e["undo_action"] != e["reduced_action"]
     assert e["nla"]["action"] is None and len(e["nla"]["strips"]) == 1, e["nla"]
     assert e["nla_max_err_mm"] <= 5.0
+
+
+def test_retarget_onto_mixamo_and_rigify_rigs_keeps_the_hold(bundled_geometry):
+    """Retarget to Rig onto a Mixamo-named rig (A-pose, centimetres under a 0.01 object scale,
+    longer arms) and Rigify's human metarig (taller): a marker on the rig's hand bone, put where
+    the character's hand touches the cup, stays within 1.5 cm of it in >= 95% of the frames that
+    need a hand; the rig's own action is kept unchanged; bad uses refused with a reason."""
+    r = bundled_geometry["retarget"]
+    for label in ("mixamo", "metarig"):
+        assert r[label]["result"] == ["FINISHED"], r[label]
+        assert r[label]["near_share"] >= 0.95, (label, r[label])
+    assert r["own_action_kept"] and r["own_action_replaced"]
+    assert r["unreal_detected"] == ["Unreal mannequin", 52]
+    assert "generated character" in r["refused_self"], r["refused_self"]
+    assert "NoSuchBone" in r["refused_map"], r["refused_map"]

@@ -244,12 +244,14 @@ def test_result_box_in_words_with_the_seed(panel):
     assert panel["pin_result"] == ["FINISHED"] and panel["after_pin"] == [7, True]
 
 
-def test_character_box_offers_reduce_keys_and_export(panel):
-    """Below the result: Reduce Keys and Export for the active character, with what to select
+def test_character_box_offers_reduce_keys_export_and_retarget(panel):
+    """Below the result: Reduce Keys, Export and Retarget (Your Rig, Bone Map) for the active character, with what to select
     when none is (the operators' poll() greys the buttons then)."""
     log = panel["draw_default"]
     ops = [e[1] for e in log if e[0] == "operator"]
-    assert "diffgrasp.reduce_keys" in ops and "diffgrasp.export_character" in ops
+    assert "diffgrasp.reduce_keys" in ops and "diffgrasp.export_character" in ops and "diffgrasp.retarget" in ops
+    props = [e[1] for e in log if e[0] == "prop"]
+    assert "rig" in props and "bone_map" in props and "diffgrasp.write_bone_map" in ops
     assert "Select a generated character (its armature or body)" in _labels(log)
 
 
