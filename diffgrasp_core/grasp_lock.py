@@ -27,6 +27,8 @@ paper-faithful sampler skips it):
 4. **Un-sinking.** Frames not fully held where a hand still sinks into the object: the hand is
    moved out along the SDF's normal by the same arm IK (``unsink``), again while it still sinks
    (at most 3 passes: one pass is a first-order step and can leave a deep hand part-way in).
+5. **Wrist range.** Each elbow swings about its shoulder-wrist line where that brings a wrist
+   bent or twisted past its anatomical range back towards it (``swivel_arms``); hands unchanged.
 
 Works at any frame rate: the plan (weights and anchors per frame) is made at the model's
 15 Hz and can be carried to the request's frames (``LockPlan.at``), where the lock runs again
@@ -614,6 +616,65 @@ def _apply(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: 
     return rm, resid
 
 
+SWIVEL_MAX_DEG = 45.0  # the farthest an elbow is swung about its shoulder-wrist line
+SWIVEL_STEP_DEG = 5.0
+SWIVEL_COST_DEG = 0.15  # per degree of swing: the model's own elbow is preferred where the wrist allows
+RAISE_COST_DEG = 200.0  # per metre the swing raises the elbow (a lifted, "chicken-wing" elbow)
+
+
+def swivel_arms(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor,
+                window: int = 9) -> tuple[torch.Tensor, dict]:
+    """Each arm swung about its shoulder-wrist line where that brings the wrist within its
+    anatomical range (``body.joint_range``): a wrist bent sideways or twisted past what a forearm
+    allows is, for most hand poses, an elbow in the wrong place. The hand's position and rotation
+    and the fingers are unchanged (the wrist lies on the line), so every hold and contact is as it
+    was; only the shoulder's and the wrist's local rotations change. Per frame, swings of up to
+    ``SWIVEL_MAX_DEG`` are scored by the wrist's excess over its range, the swing itself and any
+    lifting of the elbow; the scores are averaged over ``window`` frames before the best is taken
+    and the chosen swing is smoothed again, so the elbow moves as smoothly as the arm did.
+    Returns rotmats and {"swivel_frames": [left, right], "swivel_max_deg": [..]}."""
+    from .body.joint_range import ELBOW, WRIST, excess, forearm_angles
+
+    T = rotmats.shape[0]
+    dt = torch.float64
+    rm = rotmats.to(dt).clone()
+    bdt = body.v_template.dtype
+    with torch.no_grad():
+        out = body(rm.to(bdt), betas.reshape(1, -1).to(bdt), transl.to(bdt))
+    G = out.transforms[..., :3, :3].to(dt)
+    P = out.joints.to(dt)
+    psi = torch.deg2rad(torch.arange(-SWIVEL_MAX_DEG, SWIVEL_MAX_DEG + 1e-9, SWIVEL_STEP_DEG, dtype=dt))  # (K,)
+    K = len(psi)
+    report = {"swivel_frames": [0, 0], "swivel_max_deg": [0.0, 0.0]}
+    for h, side in ((0, "left"), (1, "right")):
+        c, s, e, w = CHAINS[h]
+        axis = P[:, w] - P[:, s]
+        axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        Rk = axis_angle_to_matrix(axis[None] * psi[:, None, None])  # (K, T, 3, 3)
+        Ge_k = Rk @ G[None, :, e]
+        Wl_k = Ge_k.transpose(-1, -2) @ G[None, :, w]  # the wrist's local rotation after each swing
+        Re = rm[:, ELBOW[side]].numpy()
+        ang = forearm_angles(Wl_k.numpy(), np.broadcast_to(Re, (K,) + Re.shape), side)
+        over = excess(ang)  # (K, T) degrees
+        if not (over[K // 2] > 0).any():
+            continue  # within range all along as it is
+        Pe_k = P[None, :, s] + torch.einsum("ktij,tj->kti", Rk, P[:, e] - P[:, s])
+        lift = (Pe_k[..., 2] - P[None, :, e, 2]).clamp_min(0).numpy()
+        cost = over + SWIVEL_COST_DEG * np.degrees(np.abs(psi.numpy()))[:, None] + RAISE_COST_DEG * lift
+        cost = uniform_filter1d(cost, window, axis=1, mode="nearest")
+        best = psi.numpy()[np.argmin(cost, axis=0)]
+        best = uniform_filter1d(best, window, mode="nearest")
+        if np.abs(best).max() < 1e-9:
+            continue
+        Rb = axis_angle_to_matrix(axis * torch.as_tensor(best, dtype=dt)[:, None])
+        Gs2, Ge2 = Rb @ G[:, s], Rb @ G[:, e]
+        rm[:, s] = G[:, c].transpose(1, 2) @ Gs2
+        rm[:, w] = Ge2.transpose(1, 2) @ G[:, w]
+        report["swivel_frames"][h] = int((np.abs(best) > 1e-6).sum())
+        report["swivel_max_deg"][h] = float(np.degrees(np.abs(best).max()))
+    return rm.to(rotmats.dtype), report
+
+
 TORSO = (J["spine1"], J["spine2"], J["spine3"])
 
 
@@ -830,7 +891,7 @@ def lock(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
                 report[k] = v
             elif k == "released":
                 report[k] = np.concatenate([report[k], v])
-            elif k == "residual_m":
+            elif k in ("residual_m", "swivel_max_deg"):
                 report[k] = [max(x, y) for x, y in zip(report[k], v)]
             elif isinstance(v, list):
                 report[k] = [x + y for x, y in zip(report[k], v)]
@@ -845,8 +906,9 @@ def lock_part(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, trans
     """``apply`` the plan (``lean``: the torso may lean to reach), then ``unsink`` the frames it does
     not hold - again while a hand still sinks deeper than its tolerance (each pass is one
     first-order step out along the SDF's normal; at most ``unsink_passes``); with the object's
-    ``surface_points``, last lift hands out of the surface it rests on (``resting_surface``;
-    ``planes``: its ``resting_planes`` for these frames, when judged over a longer motion)."""
+    ``surface_points``, lift hands out of the surface it rests on (``resting_surface``;
+    ``planes``: its ``resting_planes`` for these frames, when judged over a longer motion); last
+    swing the elbows where that brings a wrist within its range (``swivel_arms``)."""
     rm, rep = apply(body, betas, rotmats, transl, obj_rot, obj_transl, lp, lean_torso=lean)
     w = rep.pop("weight")
     moved = [0, 0]
@@ -862,7 +924,8 @@ def lock_part(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, trans
         rm, rep3 = lift_above(body, betas, rm, transl, obj_rot, obj_transl, sdf, np.asarray(surface_points), w,
                               planes=planes)
         lifted = rep3["lifted_frames"]
-    return rm, {**rep, "unsunk_frames": moved, "lifted_frames": lifted}
+    rm, rep4 = swivel_arms(body, betas, rm, transl)
+    return rm, {**rep, "unsunk_frames": moved, "lifted_frames": lifted, **rep4}
 
 
 def lock_result(scene, res, cancel=None, settle_gap: float | None = 0.001, support: int = 15,

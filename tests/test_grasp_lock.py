@@ -398,3 +398,48 @@ def test_the_lock_in_parts_matches_the_lock_whole_and_stops_on_cancel(scene):
     b = _object_frame(body, parts, tr, R, t, hand)
     assert float((a - b).norm(dim=-1).max()) < 5e-4
     assert rep_p["released"].shape == rep_w["released"].shape
+
+
+def test_swivel_brings_a_bent_wrist_back_and_leaves_the_hand_where_it_was():
+    """An arm whose wrist is flexed about 100 degrees (past its 80): the elbow swings about the
+    shoulder-wrist line, the wrist's excess shrinks, the hand (palm and fingers)
+    stays where it was to a tenth of a millimetre and the elbow keeps its bend; an arm within
+    its range is left exactly as it is."""
+    from diffgrasp_core.body.joint_range import wrist_excess
+    from diffgrasp_core.data.ik import initial_stance
+
+    from diffgrasp_core.body.model import load_body_model
+
+    body = load_body_model()
+    T = 12
+    betas = torch.zeros(1, 10, dtype=torch.float32)
+    transl, _, _ = initial_stance(body, betas)
+    J = fmt.JOINT_INDEX
+    rm = torch.eye(3, dtype=torch.float32).repeat(T, 55, 1, 1)
+    rm[:, 0] = axis_angle_to_matrix(torch.tensor([math.pi / 2, 0, 0], dtype=torch.float32))
+    rm[:, J["right_shoulder"]] = axis_angle_to_matrix(torch.tensor([0.0, 0.3, 1.0], dtype=torch.float32))
+    rm[:, J["right_elbow"]] = axis_angle_to_matrix(torch.tensor([0.0, 1.2, 0.0], dtype=torch.float32))
+    flex = torch.linspace(1.7, 1.8, T, dtype=torch.float32)  # 97-103 degrees, right hand: +z
+    rm[:, fmt.RIGHT_WRIST] = axis_angle_to_matrix(torch.stack([0 * flex, 0 * flex, flex], -1))
+    before = wrist_excess(rm.numpy(), "right")
+    assert before.min() > 15
+    out, rep = grasp_lock.swivel_arms(body, betas, rm, transl)
+    after = wrist_excess(out.numpy(), "right")
+    assert after.max() < before.min() - 10 and rep["swivel_frames"][1] == T and rep["swivel_frames"][0] == 0
+    ids = body.vertex_set("right_hand")
+    v0 = body(rm, betas, transl, vertices=ids).vertices
+    v1 = body(out, betas, transl, vertices=ids).vertices
+    o0 = body(rm, betas, transl)
+    o1 = body(out, betas, transl)
+    w = fmt.RIGHT_WRIST
+    assert torch.allclose(o0.joints[:, w], o1.joints[:, w], atol=1e-5)  # the wrist stays
+    assert torch.allclose(o0.transforms[:, w, :3, :3], o1.transforms[:, w, :3, :3], atol=1e-5)  # so does the hand
+    fingers = list(fmt.RIGHT_HAND_JOINTS)
+    assert (o0.joints[:, fingers] - o1.joints[:, fingers]).norm(dim=-1).max() < 1e-4
+    assert torch.equal(out[:, J["right_elbow"]], rm[:, J["right_elbow"]])  # the bend as it was
+    assert (v0 - v1).norm(dim=-1).median() < 1e-4  # all but the wrist crease, skinned to the forearm
+    # within range: untouched
+    ok = rm.clone()
+    ok[:, fmt.RIGHT_WRIST] = torch.eye(3, dtype=torch.float32)
+    same, rep2 = grasp_lock.swivel_arms(body, betas, ok, transl)
+    assert torch.equal(same, ok) and rep2["swivel_frames"] == [0, 0]

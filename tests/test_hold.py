@@ -233,6 +233,9 @@ def test_wrist_range_reads_flexion_deviation_and_twist():
     aa_l = np.zeros((1, 55, 3))
     aa_l[0, fmt.LEFT_WRIST] = [0, 0, -np.radians(60)]  # the left hand flexes about -z
     assert wrist_angles(axis_angle_to_matrix(torch.as_tensor(aa_l)).numpy(), "left")["flexion"][0] == pytest.approx(60, abs=0.1)
+    aa_l[0, fmt.LEFT_WRIST] = [0, 0, -np.radians(100)]  # bent past 90: still no deviation (not 180)
+    a_l = wrist_angles(axis_angle_to_matrix(torch.as_tensor(aa_l)).numpy(), "left")
+    assert a_l["flexion"][0] == pytest.approx(100, abs=0.1) and a_l["deviation"][0] == pytest.approx(0, abs=0.1)
     r = wrist_range(aa)
     assert r["wrist_out_of_range_pct"] == pytest.approx(2 / 8 * 100) and r["wrist_excess_max_deg"] == pytest.approx(20, abs=0.1)
 

@@ -95,22 +95,32 @@ def _twist(R: np.ndarray, axis: np.ndarray) -> np.ndarray:
 def wrist_angles(rotmats: np.ndarray, side: str) -> dict[str, np.ndarray]:
     """rotmats (T, 55, 3, 3) local joint rotations -> {"flexion", "deviation", "twist"} (T,)
     degrees of that hand (see module doc; twist wrapped to -180..180)."""
+    R = np.asarray(rotmats)
+    return forearm_angles(R[:, WRIST[side]], R[:, ELBOW[side]], side)
+
+
+def forearm_angles(Rw: np.ndarray, Re: np.ndarray, side: str) -> dict[str, np.ndarray]:
+    """The same from the wrist's and the elbow's local rotations (..., 3, 3) of that side."""
     d = np.array([1.0 if side == "left" else -1.0, 0.0, 0.0])  # the fingers' direction at rest
-    Rw = np.asarray(rotmats)[:, WRIST[side]]
-    Re = np.asarray(rotmats)[:, ELBOW[side]]
     dp = Rw @ d  # where the wrist points the fingers, in the forearm's frame
     along = dp @ d
-    flex = np.degrees(np.arctan2(-dp[:, 1], along))
-    dev = np.degrees(np.arctan2(dp[:, 2], along))
+    flex = np.degrees(np.arctan2(-dp[..., 1], along))
+    # deviation as the fingers' latitude toward the thumb side: bounded by +-90 and independent of
+    # flexion (an angle in the plane of the forearm would read 180 for a hand bent past 90)
+    dev = np.degrees(np.arcsin(np.clip(dp[..., 2], -1.0, 1.0)))
     tw = np.degrees(_twist(Rw, d) + _twist(Re, d))
     tw = (tw + 180.0) % 360.0 - 180.0
     return {"flexion": flex, "deviation": dev, "twist": tw}
 
 
+def excess(angles: dict[str, np.ndarray]) -> np.ndarray:
+    """Degrees by which ``forearm_angles`` are beyond ``WRIST_LIMITS_DEG`` (0 within them)."""
+    out = np.zeros(np.shape(angles["flexion"]))
+    for k, (lo, hi) in WRIST_LIMITS_DEG.items():
+        out = np.maximum(out, np.maximum(angles[k] - hi, lo - angles[k]))
+    return np.maximum(out, 0.0)
+
+
 def wrist_excess(rotmats: np.ndarray, side: str) -> np.ndarray:
     """(T,) degrees by which the hand's wrist/forearm is beyond its range (0 within it)."""
-    a = wrist_angles(rotmats, side)
-    out = np.zeros(len(a["flexion"]))
-    for k, (lo, hi) in WRIST_LIMITS_DEG.items():
-        out = np.maximum(out, np.maximum(a[k] - hi, lo - a[k]))
-    return np.maximum(out, 0.0)
+    return excess(wrist_angles(rotmats, side))
