@@ -23,6 +23,7 @@ import bpy
 import numpy as np
 
 from . import compat
+from .rig_motion import motion_action
 from .scene_io import MARK, SceneError
 
 FORMATS = {".fbx": "FBX", ".glb": "GLTF", ".gltf": "GLTF"}
@@ -35,7 +36,7 @@ def character_of(ob) -> "bpy.types.Object | None":
         return None
     if ob.type != "ARMATURE" and ob.parent is not None and ob.parent.type == "ARMATURE":
         ob = ob.parent
-    return ob if ob.type == "ARMATURE" and ob.animation_data and ob.animation_data.action else None
+    return ob if ob.type == "ARMATURE" and motion_action(ob) is not None else None
 
 
 def export_problem(rig, path: str) -> str | None:
@@ -59,7 +60,7 @@ def _action_range(action) -> tuple[int, int]:
 def _contact_values(rig, frames: np.ndarray) -> dict[str, np.ndarray]:
     """Each contact property's value on every frame (0 where the action does not key it)."""
     out = {p: np.zeros(len(frames)) for p in CONTACT_PROPS}
-    for fc in compat.all_fcurves(rig.animation_data.action):
+    for fc in compat.all_fcurves(motion_action(rig)):
         for p in CONTACT_PROPS:
             if fc.data_path == f'["{p}"]':
                 out[p] = np.array([fc.evaluate(float(f)) for f in frames])
@@ -97,7 +98,7 @@ def export_character(context, rig, path: str) -> Path:
         raise SceneError(problem)
     fmt = FORMATS[Path(path).suffix.lower()]
     scene, vl = context.scene, context.view_layer
-    lo, hi = _action_range(rig.animation_data.action)
+    lo, hi = _action_range(motion_action(rig))
     frames = np.arange(lo, hi + 1)
     kept = {"selected": [o for o in vl.objects if o.select_get()], "active": vl.objects.active,
             "range": (scene.frame_start, scene.frame_end), "frame": scene.frame_current,

@@ -58,7 +58,8 @@ def reduce_keys(context, rig, max_error_mm: float = 5.0, nla: bool = False) -> d
     active action. Returns {'keys_before', 'keys_after', 'max_error_mm', 'action', 'exact', 'rounds'}."""
     ad = rig.animation_data if rig is not None else None
     if rig is None or rig.type != "ARMATURE" or ad is None or ad.action is None:
-        raise SceneError("select an armature with an action (the generated character) to reduce its keys")
+        raise SceneError("select an armature with an active action (the generated character) to reduce its keys "
+                         "(a motion already placed as an NLA strip is reduced: pick its action again to redo it)")
     if not max_error_mm > 0:
         raise SceneError(f"the joint error bound must be above 0 mm (got {max_error_mm})")
     exact = ad.action

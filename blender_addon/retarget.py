@@ -32,7 +32,7 @@ import bpy
 import numpy as np
 
 from . import compat
-from .rig_motion import ArmatureFK, armature_channels, channel_pose, dense_values
+from .rig_motion import ArmatureFK, armature_channels, channel_pose, dense_values, motion_action
 from .scene_io import MARK, SceneError
 
 SIDES = {"left": ("L", "Left", "l"), "right": ("R", "Right", "r")}
@@ -207,14 +207,14 @@ def retarget(context, source, target, user_map: dict[str, str] | None = None, ha
     the wrists' largest distance from the source's, mm)."""
     preset, mp = bone_map(source, target, user_map)
     context.view_layer.update()  # the rigs' world matrices as they are now
-    sad = source.animation_data
-    if sad is None or sad.action is None:
+    src_action = motion_action(source)
+    if src_action is None:
         raise SceneError(f"'{source.name}' has no action to retarget")
-    lo, hi = (int(round(v)) for v in sad.action.frame_range)
+    lo, hi = (int(round(v)) for v in src_action.frame_range)
     frames = np.arange(lo, hi + 1)
     T = len(frames)
     # the source, posed on every frame (world)
-    fk, chans = armature_channels(source, sad.action, frames)
+    fk, chans = armature_channels(source, src_action, frames)
     Ms = fk.matrices(*channel_pose(fk, chans, [c[1] for c in chans], frames))  # (T, Ns, 4, 4)
     Bs = fk.B
     Ws = np.array(source.matrix_world, dtype=np.float64)
@@ -289,7 +289,7 @@ def retarget(context, source, target, user_map: dict[str, str] | None = None, ha
                 M[:, j] = tg.rel[j] @ basis[:, j] if p < 0 else M[:, p] @ tg.rel[j] @ basis[:, j]
 
     arms = {side: [tidx[mp[f"{side}_{k}"]] for k in ("shoulder", "elbow", "wrist")] for side in ("left", "right")}
-    hold = _hold_weights(sad.action, frames)  # per side: 1 while the source's hand holds, ramps around
+    hold = _hold_weights(src_action, frames)  # per side: 1 while the source's hand holds, ramps around
     reach = {side: float(np.linalg.norm(Pt_rest[e] - Pt_rest[a]) + np.linalg.norm(Pt_rest[w] - Pt_rest[e]))
              for side, (a, e, w) in arms.items()}
     spine = [tidx[mp[n]] for n in ("spine1", "spine2", "spine3") if n in mp]
@@ -334,7 +334,7 @@ def retarget(context, source, target, user_map: dict[str, str] | None = None, ha
             held = hold[side] >= 1 - 1e-9
             wrist_err[side] = float(np.linalg.norm(to_w(M[:, w, :3, 3]) - goal, axis=-1)[held].max() * 1000
                                     if held.any() else 0.0)
-    _write(target, source, sad.action, frames, basis, tg, set(want) | {pel_t}, pel_t)
+    _write(target, source, src_action, frames, basis, tg, set(want) | {pel_t}, pel_t)
     blocked = sorted({tg.names[j] for j in want for c in target.pose.bones[tg.names[j]].constraints if c.enabled
                       and c.influence > 0})
     return {"preset": preset, "bones": len(mp), "frames": T, "wrist_err_mm": wrist_err, "leaned_frames": leaned,

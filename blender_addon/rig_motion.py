@@ -11,6 +11,17 @@ import numpy as np
 
 from . import compat
 
+def motion_action(ob):
+    """The action that animates ``ob``: its active action, else its first NLA strip's (Reduce Keys
+    can place the motion as a strip); None if it has neither."""
+    ad = ob.animation_data if ob is not None else None
+    if ad is None:
+        return None
+    if ad.action is not None:
+        return ad.action
+    return next((st.action for tr in ad.nla_tracks for st in tr.strips if st.action is not None), None)
+
+
 BONE_PATH = re.compile(r'^pose\.bones\["(.+)"\]\.(rotation_quaternion|location)$')
 
 

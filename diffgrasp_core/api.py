@@ -659,6 +659,13 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
         t1 = time.perf_counter()
         look_pass(scene, res, cancel)
         timings["look"] = time.perf_counter() - t1
+    if cfg.plant and baseline is None:
+        from .posture import plant_pass
+
+        report(0.9, "feet")
+        t1 = time.perf_counter()
+        plant_pass(scene, res, cancel)
+        timings["plant"] = time.perf_counter() - t1
     report(0.9, "ranking")
     t1 = time.perf_counter()
     scores = quick_scores(scene, res, cancel)

@@ -185,7 +185,8 @@ def _request_from_args(args):
         max_duration=getattr(args, "max_duration", None),
         options={**({"lock": False} if getattr(args, "no_lock", False) else {}),
                  **({"lock_close": False} if getattr(args, "no_close", False) else {}),
-                 **({"look": False} if getattr(args, "no_look", False) else {})})
+                 **({"look": False} if getattr(args, "no_look", False) else {}),
+                 **({"plant": False} if getattr(args, "no_plant", False) else {})})
 
 
 def _check_writable(out: Path) -> None:
@@ -349,6 +350,8 @@ def build_parser() -> argparse.ArgumentParser:
     ge.add_argument("--no-look", action="store_true",
                     help="leave the head as sampled (by default the neck and head turn toward the object while a "
                          "hand reaches for it or handles it)")
+    ge.add_argument("--no-plant", action="store_true",
+                    help="leave the legs as sampled (by default a standing foot is held where it stands)")
     ge.add_argument("--samples", type=int, default=1, help="candidates, ranked by plausibility (best -> OUT.npz)")
     ge.add_argument("--max-duration", type=float, default=None, metavar="SECONDS",
                     help="refuse motions longer than this (default 900 s: a 15-minute clip takes about 10 minutes "

@@ -8,6 +8,12 @@ reach their grasps (``grasp_lock.lock_result``).
 ``look_at`` / ``look_pass``: the neck and head turn so the face points at the object while a
 hand reaches for it or handles it.
 
+``plant_feet`` / ``plant_pass``: a foot that stands (its ankle within ``PLANT_M`` of its lowest
+height and slower than ``PLANT_SPEED``) stays where it stands: over each such run the ankle is
+held at the run's middle position and the foot at its middle rotation, the leg reaching it by
+two-bone IK (the knee bends about its hinge, the hip swings the leg), blended in and out over
+``PLANT_RAMP`` frames. Only the hips, knees and ankles move (the pelvis does not).
+
 Where to look: frames where the object moves or is held in the air, or a hand is within
 ``NEAR_M`` of it, widened ``LEAD_S`` earlier (gaze leads the hand) and ``TRAIL_S`` later; the
 weight ramps in and out over ``RAMP_S`` (no snap). How: per frame, the minimal rotation taking
@@ -33,6 +39,12 @@ TRAIL_S = 0.3
 RAMP_S = 0.35
 FREE_DEG = 12.0
 SHARE = {"neck": 0.6, "head": 0.4}
+PLANT_M = 0.015  # ankle height above its lowest that still stands
+PLANT_SPEED = 0.3  # m/s: an ankle moving faster is stepping, not standing
+PLANT_MIN = 3  # frames: a shorter stand is not held
+PLANT_RAMP = 3  # frames of blend into and out of a held stand
+LEGS = {"left": (J["left_hip"], J["left_knee"], J["left_ankle"], J["left_foot"]),
+        "right": (J["right_hip"], J["right_knee"], J["right_ankle"], J["right_foot"])}
 
 
 def attention_weights(need: np.ndarray, hand_dist: np.ndarray, fps: float) -> np.ndarray:
@@ -224,3 +236,101 @@ def _slerp_rot(q0: torch.Tensor, q1: torch.Tensor, w: torch.Tensor) -> torch.Ten
     a = torch.where(small, 1 - w, torch.sin((1 - w) * th) / s.clamp_min(1e-12))
     b = torch.where(small, w, torch.sin(w * th) / s.clamp_min(1e-12))
     return quaternion_to_matrix(a * q0 + b * q1)
+
+
+def stand_runs(z: np.ndarray, xy: np.ndarray, fps: float) -> list[tuple[int, int]]:
+    """[(first, last)] frames where a foot stands: ankle height within PLANT_M of its lowest, and
+    its horizontal speed under PLANT_SPEED, for at least PLANT_MIN frames."""
+    T = len(z)
+    speed = np.zeros(T)
+    if T > 1:
+        v = np.linalg.norm(np.diff(xy, axis=0), axis=-1) * fps
+        speed[1:] = v
+        speed[:-1] = np.maximum(speed[:-1], v)
+    ok = (z < z.min() + PLANT_M) & (speed < PLANT_SPEED)
+    runs, t = [], 0
+    while t < T:
+        if ok[t]:
+            e = t
+            while e + 1 < T and ok[e + 1]:
+                e += 1
+            if e - t + 1 >= PLANT_MIN:
+                runs.append((t, e))
+            t = e + 1
+        else:
+            t += 1
+    return runs
+
+
+def plant_feet(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, fps: float
+               ) -> tuple[torch.Tensor, dict]:
+    """rotmats (T, 55, 3, 3) with standing feet held still (module doc). Returns rotmats and
+    {"planted_frames": [left, right]}."""
+    from .rotations import axis_angle_to_matrix, matrix_to_quaternion, quaternion_to_matrix, slerp
+
+    dt = torch.float64
+    rm = rotmats.to(dt).clone()
+    T = rm.shape[0]
+    bdt = body.v_template.dtype
+    with torch.no_grad():
+        out = body(rm.to(bdt), betas.reshape(1, -1).to(bdt), transl.to(bdt))
+    G = out.transforms[..., :3, :3].to(dt)
+    P = out.joints.to(dt)
+    rest = body.rest_joints(betas.reshape(1, -1).to(bdt))[0].to(dt)
+    report = {"planted_frames": [0, 0]}
+    for k, (side, (hip, knee, ankle, _)) in enumerate(LEGS.items()):
+        straight = float((rest[ankle] - rest[hip]).norm())  # hip-ankle distance with the knee at 0: no further
+        runs = stand_runs(P[:, ankle, 2].numpy(), P[:, ankle, :2].numpy(), fps)
+        if not runs:
+            continue
+        w = np.zeros(T)
+        goal_p = P[:, ankle].clone()
+        goal_q = matrix_to_quaternion(G[:, ankle])
+        for a, b in runs:
+            m = (a + b) // 2
+            lo, hi = max(0, a - PLANT_RAMP), min(T - 1, b + PLANT_RAMP)
+            for t in range(lo, hi + 1):
+                wt = 1.0 if a <= t <= b else 1.0 - (a - t if t < a else t - b) / (PLANT_RAMP + 1)
+                if wt > w[t]:
+                    w[t] = wt
+                    goal_p[t] = P[t, ankle] + wt * (P[m, ankle] - P[t, ankle])
+                    q0, q1 = matrix_to_quaternion(G[t, ankle]), matrix_to_quaternion(G[m, ankle])
+                    q1 = torch.where((q0 * q1).sum() < 0, -q1, q1)
+                    goal_q[t] = slerp(q0[None], q1[None], torch.tensor([[wt]], dtype=dt))[0]
+        f = torch.as_tensor(np.flatnonzero(w > 0))
+        report["planted_frames"][k] = int((w >= 1).sum())
+        Gp, Gh, Gk = G[f, J["pelvis"]], G[f, hip], G[f, knee]
+        Ph, Pk, Pa = P[f, hip], P[f, knee], P[f, ankle]
+        target = goal_p[f]
+        # the knee bends about its hinge (the thigh's x axis) so |hip -> ankle| matches
+        v, u = Ph - Pk, Pa - Pk
+        la, lb = v.norm(dim=-1), u.norm(dim=-1)
+        d = (target - Ph).norm(dim=-1).clamp(min=(la - lb).abs() + 1e-5,
+                                             max=(la + lb).clamp(max=straight) * (1 - 1e-5))
+        ang0 = torch.acos(((v * u).sum(-1) / (la * lb)).clamp(-1, 1))
+        ang1 = torch.acos(((la ** 2 + lb ** 2 - d ** 2) / (2 * la * lb)).clamp(-1, 1))
+        axis = Gh[:, :, 0]  # the knee's hinge: + bends the shin back
+        Rb = axis_angle_to_matrix(axis * (ang0 - ang1)[:, None])
+        Gk1 = Rb @ Gk
+        Pa1 = Pk + torch.einsum("tij,tj->ti", Rb, u)
+        # the hip swings the leg onto the target
+        a_ = Pa1 - Ph
+        b_ = target - Ph
+        a_, b_ = a_ / a_.norm(dim=-1, keepdim=True), b_ / b_.norm(dim=-1, keepdim=True)
+        cr = torch.cross(a_, b_, dim=-1)
+        sn = cr.norm(dim=-1, keepdim=True)
+        Rs = axis_angle_to_matrix(cr / sn.clamp_min(1e-12) * torch.atan2(sn, (a_ * b_).sum(-1, keepdim=True)))
+        Gh2, Gk2 = Rs @ Gh, Rs @ Gk1
+        rm[f, hip] = Gp.transpose(1, 2) @ Gh2
+        rm[f, knee] = Gh2.transpose(1, 2) @ Gk2
+        rm[f, ankle] = Gk2.transpose(1, 2) @ quaternion_to_matrix(goal_q[f])
+    return rm.to(rotmats.dtype), report
+
+
+def plant_pass(scene, res, cancel=None) -> None:
+    """``plant_feet`` for every candidate (``sampling.SampleResult``, 15 Hz, in place)."""
+    from .guidance import check_cancel
+
+    for i in range(res.rotmats.shape[0]):
+        check_cancel(cancel)
+        res.rotmats[i], _ = plant_feet(scene.body, scene.betas, res.rotmats[i], res.transl[i], 15.0)

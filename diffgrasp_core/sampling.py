@@ -56,6 +56,7 @@ class SamplerConfig:
     lock_lean: bool = True  # where a held wrist is beyond the arm's reach, the torso leans towards it (grasp_lock.lean)
     lock_close: bool = True  # each held hand is closed on the object with opposition first (finger_closure.py)
     look: bool = True  # the neck and head turn toward the object while it is reached for and handled (posture.py)
+    plant: bool = True  # a standing foot stays where it stands (posture.plant_feet)
     upright: bool = True  # with the lock: no backward lean of the trunk beyond 4 degrees (posture.upright)
     reach_in: bool = True  # a hand already at a resting object at the first frame starts from a stance and reaches (posture.reach_in)
     guide: GuidanceConfig = GuidanceConfig()

@@ -101,6 +101,8 @@ def run_checks(rig_name: str, grasped: str, folder: Path, measure, summary) -> d
                   "strips": [[st.name, st.action.name, int(st.frame_start)] for tr in ad.nla_tracks for st in tr.strips]}
     J3, _ = joints(rig, frames)
     out["nla_max_err_mm"] = float(np.linalg.norm(J3 - J0, axis=-1).max() * 1000)
+    out["export_after_nla"] = error(lambda: bpy.ops.diffgrasp.export_character(filepath=str(folder / "nla.glb"),
+                                                                               file_format="GLB"))
 
     # re-import each file into an empty scene at the same frame rate
     s = bpy.context.scene

@@ -336,6 +336,7 @@ def test_reduced_keys_are_few_bezier_within_5mm_and_still_hold(bundled_geometry)
     assert e["undo_max_err_mm"] < 1e-3 and e["undo_action"] != e["reduced_action"]
     assert e["nla"]["action"] is None and len(e["nla"]["strips"]) == 1, e["nla"]
     assert e["nla_max_err_mm"] <= 5.0
+    assert e["export_after_nla"] == "ran"  # a motion placed as an NLA strip still exports
 
 
 def test_retarget_onto_mixamo_and_rigify_rigs_keeps_the_hold(bundled_geometry):

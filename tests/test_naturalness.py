@@ -222,3 +222,40 @@ def test_reach_in_starts_from_the_stance():
     short = np.zeros(T, bool)
     short[8:] = True
     assert reach_in(rm, short, np.full(T, 0.05), 15.0)[1] == 0
+
+
+def test_plant_feet_holds_a_standing_foot_and_lets_a_step_go(body):
+    """The pelvis sways 6 cm sideways and the legs follow it (the feet skate); the left foot also
+    lifts for a step mid-clip. After plant_feet: while a foot stands its ankle stays within
+    a millimetre, the lifted foot is left as it was, the pelvis and everything above the hips
+    unchanged, the knees never straighten past zero."""
+    from diffgrasp_core.body.joint_range import BODY_LIMITS_DEG, body_excess
+    from diffgrasp_core.posture import plant_feet
+    from diffgrasp_core.rotations import axis_angle_to_matrix
+
+    n = 30
+    p = _standing(n)
+    rm = axis_angle_to_matrix(torch.as_tensor(p, dtype=torch.float32))
+    transl = torch.zeros(n, 3)
+    transl[:, 0] = 0.06 * torch.sin(torch.linspace(0, 3.1416, n))  # sideways sway: the feet slide with it
+    lift = torch.zeros(n)
+    lift[9:21] = torch.tensor([0.2, 0.4, 0.6, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.6, 0.4, 0.2])  # a step: the left foot lifts
+    rm[:, J["left_hip"]] = axis_angle_to_matrix(torch.stack([-lift, 0 * lift, 0 * lift], -1)) @ rm[:, J["left_hip"]]
+    rm[:, J["left_knee"]] = axis_angle_to_matrix(torch.stack([2 * lift, 0 * lift, 0 * lift], -1)) @ rm[:, J["left_knee"]]
+    with torch.no_grad():
+        j0 = body(rm, torch.zeros(1, 10), transl).joints
+    out, rep = plant_feet(body, torch.zeros(10), rm, transl, 15.0)
+    with torch.no_grad():
+        j1 = body(out, torch.zeros(1, 10), transl).joints
+    ra = J["right_ankle"]
+    assert float((j0[:, ra, 0].max() - j0[:, ra, 0].min())) > 0.05  # it skated with the pelvis
+    assert float((j1[3:-3, ra, :2] - j1[15, ra, :2]).norm(dim=-1).max()) < 1e-3  # now it stands
+    la = J["left_ankle"]
+    assert torch.allclose(j1[13:17, la], j0[13:17, la], atol=1e-6)  # the step is not held (beyond the blend)
+    assert float((j1[1:8, la, :2] - j1[4, la, :2]).norm(dim=-1).max()) < 1e-3  # before it, the foot stood
+    assert rep["planted_frames"][1] >= n - 2 and 0 < rep["planted_frames"][0] < n - 6
+    legs = [J[f"{s}_{k}"] for s in ("left", "right") for k in ("hip", "knee", "ankle")]
+    others = [j for j in range(55) if j not in legs]
+    assert torch.equal(out[:, others], rm[:, others])
+    knees = [list(BODY_LIMITS_DEG).index(k) for k in ("left_knee", "right_knee")]
+    assert body_excess(matrix_to_axis_angle(out).numpy())[:, knees].max() < 1.0
