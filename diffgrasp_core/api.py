@@ -394,7 +394,7 @@ MIN_DURATION = 0.5  # s: shorter motions leave no time to reach and hold
 MAX_DURATION = 900.0  # s: longer motions are refused unless the request raises its max_duration
 MAX_FRAMES = 100_000  # output frames: more are refused (a lower rate, or a shorter clip)
 OUT_CHUNK = 4096  # output frames converted at once
-SECONDS_PER_CLIP_SECOND = 0.65  # compute per second of motion, one candidate, fast sampler, 2-core CPU
+SECONDS_PER_CLIP_SECOND = 1.05  # compute per second of motion, one candidate, fast sampler, 2-core CPU (1 and 3 min measured)
 BODY_THROUGH_MM = 30.0  # a result whose object passes deeper than this through the body is warned about
 FLOOR_TOL = 0.03  # m: the object may dip this far below the floor (z = 0) before it is refused
 MAX_SEED = 2**63 - 1 - 64  # the candidates' seeds (seed + i, i < 64) fit a signed 64-bit integer
