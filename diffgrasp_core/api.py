@@ -17,7 +17,7 @@ import numbers
 import os
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -479,7 +479,10 @@ def sampler_config(req: GraspRequest, model: LoadedModel | None = None) -> Sampl
         if isinstance(s, bool) or not isinstance(s, numbers.Integral) or not 1 <= int(s) <= 1000:
             raise RequestError(f"steps must be an integer in 1..1000, got {s!r}")
         kw["steps"] = int(s)
+    optional = {f.name for f in fields(cfg) if "None" in str(f.type)}  # None switches these off
     for k, v in kw.items():  # a value of the option's own type ("no" is not False)
+        if v is None and k in optional:
+            continue
         default = getattr(cfg.guide, k[6:], None) if k.startswith("guide_") and k != "guide_at" else getattr(cfg, k, None)
         if isinstance(default, bool) and not isinstance(v, (bool, np.bool_)):
             raise RequestError(f"option {k} must be True or False, got {v!r}")

@@ -199,7 +199,17 @@ BAD = [
     (dict(options={"look": 0}), "option look must be True or False"),
     (dict(options={"guide_contact_threshold": "0.1"}), "option guide_contact_threshold must be a number"),
     (dict(options={"overlap": True}), "option overlap must be a number"),
+    (dict(options={"lock_lean": None}), "option lock_lean must be True or False"),
 ]
+
+
+def test_options_documented_as_none_take_none():
+    """An option whose default may be None (None: that step off) takes None; others do not."""
+    from diffgrasp_core.api import GraspRequest, sampler_config
+
+    req = GraspRequest(fps=15, keyframes=[{"frame": 0, "location": [0, -0.4, 0.8]}], mesh_path="x.ply",
+                       options={"lock_settle": None})
+    assert sampler_config(req).lock_settle is None
 
 
 @pytest.mark.parametrize("change,message", BAD)
