@@ -47,7 +47,7 @@ from .body.hand_parts import hand_parts
 from .body.model import BodyModel, BodyOutput
 from .guidance import check_cancel
 from .metrics import exact_near, grid_normals, hand_holds_alone, moving_frames
-from .rotations import axis_angle_to_matrix, matrix_to_quaternion, quaternion_to_matrix, slerp
+from .rotations import axis_angle_to_matrix, matrix_to_quaternion, quaternion_to_matrix, rot_between, slerp
 
 J = fmt.JOINT_INDEX
 CHAINS = {0: (J["left_collar"], J["left_shoulder"], J["left_elbow"], fmt.LEFT_WRIST),
@@ -530,17 +530,6 @@ def settle(pts: torch.Tensor, sdf, gap: float = 0.001, allow: float = 0.002, ite
     return out[0] if single else out
 
 
-def _rot_between(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """(N, 3), (N, 3) -> (N, 3, 3): the smallest rotation taking direction a onto direction b."""
-    a = a / a.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    b = b / b.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    axis = torch.cross(a, b, dim=-1)
-    s = axis.norm(dim=-1, keepdim=True)
-    c = (a * b).sum(-1, keepdim=True)
-    ang = torch.atan2(s, c)
-    return axis_angle_to_matrix(axis / s.clamp_min(1e-12) * ang)
-
-
 def _apply(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
            obj_transl: torch.Tensor, weight: np.ndarray, lp: LockPlan) -> tuple[torch.Tensor, np.ndarray]:
     """One pass of the lock with the given weights (T, 2): rotmats (float64) and the wrist's
@@ -598,7 +587,7 @@ def _apply(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: 
             Ge1 = Rb @ Ge
             Pw1 = Pe + torch.einsum("tij,tj->ti", Rb, u)
             # 2. the shoulder swings the arm onto the target
-            Rs = _rot_between(Pw1 - Ps, P_t - Ps)
+            Rs = rot_between(Pw1 - Ps, P_t - Ps)
             Gs2 = Rs @ Gs
             Ge2 = Rs @ Ge1
             rm[f, s] = Gc.transpose(1, 2) @ Gs2

@@ -266,7 +266,7 @@ def plant_feet(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.T
                ) -> tuple[torch.Tensor, dict]:
     """rotmats (T, 55, 3, 3) with standing feet held still (module doc). Returns rotmats and
     {"planted_frames": [left, right]}."""
-    from .rotations import axis_angle_to_matrix, matrix_to_quaternion, quaternion_to_matrix, slerp
+    from .rotations import axis_angle_to_matrix, matrix_to_quaternion, quaternion_to_matrix, rot_between, slerp
 
     dt = torch.float64
     rm = rotmats.to(dt).clone()
@@ -313,13 +313,7 @@ def plant_feet(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.T
         Rb = axis_angle_to_matrix(axis * (ang0 - ang1)[:, None])
         Gk1 = Rb @ Gk
         Pa1 = Pk + torch.einsum("tij,tj->ti", Rb, u)
-        # the hip swings the leg onto the target
-        a_ = Pa1 - Ph
-        b_ = target - Ph
-        a_, b_ = a_ / a_.norm(dim=-1, keepdim=True), b_ / b_.norm(dim=-1, keepdim=True)
-        cr = torch.cross(a_, b_, dim=-1)
-        sn = cr.norm(dim=-1, keepdim=True)
-        Rs = axis_angle_to_matrix(cr / sn.clamp_min(1e-12) * torch.atan2(sn, (a_ * b_).sum(-1, keepdim=True)))
+        Rs = rot_between(Pa1 - Ph, target - Ph)  # the hip swings the leg onto the target
         Gh2, Gk2 = Rs @ Gh, Rs @ Gk1
         rm[f, hip] = Gp.transpose(1, 2) @ Gh2
         rm[f, knee] = Gh2.transpose(1, 2) @ Gk2

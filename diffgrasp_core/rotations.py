@@ -21,6 +21,8 @@ __all__ = [
     "axis_angle_to_rot6d",
     "rot6d_to_axis_angle",
     "rotation_about",
+    "rot_between",
+    "slerp",
 ]
 
 
@@ -154,3 +156,14 @@ def rotation_about(axis, angle: float):
     axis = np.asarray(axis, float) / np.linalg.norm(axis)
     K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
     return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def rot_between(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(N, 3), (N, 3) -> (N, 3, 3): the smallest rotation taking direction a onto direction b."""
+    a = a / a.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    b = b / b.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    axis = torch.cross(a, b, dim=-1)
+    s = axis.norm(dim=-1, keepdim=True)
+    c = (a * b).sum(-1, keepdim=True)
+    ang = torch.atan2(s, c)
+    return axis_angle_to_matrix(axis / s.clamp_min(1e-12) * ang)
