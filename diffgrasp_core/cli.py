@@ -199,6 +199,35 @@ def _check_writable(out: Path) -> None:
         raise RequestError(f"--out {out} {problem}")
 
 
+def _ctrl_c_cancels():
+    """A cancel event that Ctrl-C sets (the run stops at its next check, within a second); a
+    second Ctrl-C interrupts at once. Cancelling through the event rather than letting
+    KeyboardInterrupt fly keeps the exit status 130 even when the interrupt would land inside a
+    library's own call into Python."""
+    import signal
+    import threading
+
+    event = threading.Event()
+    if not threading_main():
+        return event  # signals reach the main thread only: an embedding caller cancels its own way
+
+    def on_sigint(signum, frame):
+        if event.is_set():
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+            raise KeyboardInterrupt
+        event.set()
+
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # an ignored Ctrl-C stays ignored
+        signal.signal(signal.SIGINT, on_sigint)
+    return event
+
+
+def threading_main() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
 def _cmd_generate(args) -> int:
     from .api import generate
 
@@ -209,7 +238,14 @@ def _cmd_generate(args) -> int:
 
         raise RequestError(f"--out must end in .npz, got {out.name}")
     _check_writable(out)
-    m = generate(req, progress=_Progress(not args.quiet))
+    import signal
+
+    before = signal.getsignal(signal.SIGINT)
+    try:
+        m = generate(req, progress=_Progress(not args.quiet), cancel=_ctrl_c_cancels())
+    finally:
+        if threading_main():
+            signal.signal(signal.SIGINT, before)
     paths = [m.save(out)]
     for i, alt in enumerate(m.alternatives, 1):
         paths.append(alt.save(out.with_name(f"{out.stem}_{i}.npz")))
