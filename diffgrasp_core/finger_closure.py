@@ -22,13 +22,13 @@ import numpy as np
 import torch
 
 from .body.hand_parts import hand_part_labels
-from .data.hand import FINGERS, PRE_SHAPE, HandGeometry, _to_obj, close_fingers, joint_axes, rest_frame
+from .data.hand import (DIAGONAL_TILT, FINGERS, OPPOSED_THUMB, PRE_SHAPE, HandGeometry, _to_obj, close_fingers,
+                        joint_axes, rest_frame)
 from .grasp_lock import depenetrate
 from .metrics import exact_near, exact_normals, hold_frames
 from .rotations import axis_angle_to_matrix
 
 SURFACE_ALLOW = 0.003  # m: how far below a resting surface's plane a hand vertex may be
-DIAGONAL_TILT = (-1.0, -0.5)  # rad: the diagonal power grip's roll (``data.hand.synthesize_grasp``'s tilt)
 
 
 @dataclass
@@ -133,7 +133,7 @@ class HandCloser:
                 ok = True
                 break
         if not ok and search:
-            for R, t, fingers in self._generator_grasps(h, R0, t0, obstacle):
+            for R, t, fingers in self._generator_grasps(h, R0, t0, obstacle, other=other):
                 tried += 1
                 pts = self._points(h, R, t, fingers)
                 held, parts = self._holds(h, pts, other)
@@ -329,7 +329,7 @@ class HandCloser:
                 opt.step()
             return angles(dth).detach().numpy().astype(np.float64), np.asarray(t, np.float64) + dt.detach().numpy()
 
-    def _generator_grasps(self, h: int, R0: np.ndarray, t0: np.ndarray, obstacle, tries: int = 3):
+    def _generator_grasps(self, h: int, R0: np.ndarray, t0: np.ndarray, obstacle, tries: int = 3, other=None):
         """(R, t, fingers (15, 3, 3)) grasps of the data generator's kinds for this object's size
         (``data.hand.synthesize_grasp``: power, top, pinch, or palms pressing on a large one),
         approached from where the network's wrist is, in the object's frame."""
@@ -356,11 +356,15 @@ class HandCloser:
         obst = None if obstacle is None else (lambda p: obstacle(np.asarray(p) + o))
         rng = np.random.default_rng(0)
         tries_of = [(kind, {}) for kind in kinds]
-        if "power" in kinds:  # then a diagonal power grip (fingers up, the thumb round the front): wider objects
-            tries_of.insert(1, ("power", {"tilt": DIAGONAL_TILT}))
+        if "power" in kinds:  # then a diagonal power grip (fingers up, the thumb round the front): wider objects,
+            # and the same with the thumb spread to close round the far side from the fingers (a can, a wide jar;
+            # twice the tries: a smaller hand holds one in about half of them)
+            tries_of[1:1] = [("power", {"tilt": DIAGONAL_TILT}),
+                             ("power", {"tilt": DIAGONAL_TILT, "thumb": OPPOSED_THUMB, "tries": 2 * tries})]
         for kind, kw in tries_of:
-            g = synthesize_grasp(self.hands[h], gsdf, extent, kind, a, rng, tries=tries, obstacle=obst,
-                                 prefer_hold=True, **kw)
+            kw = dict(kw)
+            g = synthesize_grasp(self.hands[h], gsdf, extent, kind, a, rng, tries=kw.pop("tries", tries), obstacle=obst,
+                                 prefer_hold=True, hold_check=lambda pts, d: self._holds(h, pts + o, other)[0], **kw)
             if g is not None:
                 yield g.R_ow, g.t_ow + o, axis_angle_to_matrix(torch.as_tensor(g.fingers)).numpy()
 

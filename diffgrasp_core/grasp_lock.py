@@ -664,6 +664,58 @@ def swivel_arms(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, tra
     return rm.to(rotmats.dtype), report
 
 
+PRONATE_MAX_DEG = 60.0  # the most forearm twist moved between the wrist and the elbow
+PRONATE_STEP_DEG = 2.5
+PRONATE_COST_DEG = 0.01  # per degree moved: the model's own split is preferred where the wrist allows
+
+
+def pronate_forearms(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, window: int = 9
+                     ) -> tuple[torch.Tensor, dict]:
+    """Each forearm turned about its own bone (pronation / supination) where that brings the wrist
+    within its anatomical range (``body.joint_range``): a hand bent sideways past the little
+    range of radial-ulnar deviation is, with the forearm turned, a hand bent in flexion, whose
+    range is four times larger; that is how a person's wrist takes such a pose. The twist is
+    moved from the wrist to the elbow joint (the elbow's rotation turns by tau about the
+    elbow-to-wrist bone, the wrist's back by -tau), so the hand's position and rotation, the
+    fingers and the elbow's bend are unchanged, and so is the forearm's total twist; only where
+    the wrist's flexion and deviation are read from turns (the elbow kept within its own range). Per frame, turns of up to
+    ``PRONATE_MAX_DEG`` are scored by the wrist's excess over its range and the turn itself;
+    scores are averaged over ``window`` frames, the best taken and smoothed again.
+    Returns rotmats and {"pronate_frames": [left, right], "pronate_max_deg": [..]}."""
+    from .body.joint_range import ELBOW, WRIST, excess, forearm_angles, joint_excess
+
+    dt = torch.float64
+    rm = rotmats.to(dt).clone()
+    bdt = body.v_template.dtype
+    with torch.no_grad():
+        J0 = body.rest_joints(betas.reshape(1, -1).to(bdt))[0].to(dt)
+    tau = torch.deg2rad(torch.arange(-PRONATE_MAX_DEG, PRONATE_MAX_DEG + 1e-9, PRONATE_STEP_DEG, dtype=dt))  # (K,)
+    K = len(tau)
+    report = {"pronate_frames": [0, 0], "pronate_max_deg": [0.0, 0.0]}
+    for h, side in ((0, "left"), (1, "right")):
+        e, w = ELBOW[side], WRIST[side]
+        u = J0[w] - J0[e]
+        u = u / u.norm().clamp_min(1e-9)  # the forearm bone in the elbow's frame (rest frames are the world's)
+        Rt = axis_angle_to_matrix(u[None] * tau[:, None])  # (K, 3, 3)
+        Re_k = rm[None, :, e] @ Rt[:, None]  # (K, T, 3, 3)
+        Rw_k = Rt.transpose(1, 2)[:, None] @ rm[None, :, w]
+        over = excess(forearm_angles(Rw_k.numpy(), Re_k.numpy(), side))  # (K, T)
+        if not (over[K // 2] > 0).any():
+            continue
+        over = over + joint_excess(f"{side}_elbow", Re_k.numpy())  # the elbow kept within its own range
+        cost = over + PRONATE_COST_DEG * np.degrees(np.abs(tau.numpy()))[:, None]
+        cost = uniform_filter1d(cost, window, axis=1, mode="nearest")
+        best = uniform_filter1d(tau.numpy()[np.argmin(cost, axis=0)], window, mode="nearest")
+        if np.abs(best).max() < 1e-9:
+            continue
+        Rb = axis_angle_to_matrix(u[None] * torch.as_tensor(best, dtype=dt)[:, None])  # (T, 3, 3)
+        rm[:, e] = rm[:, e] @ Rb
+        rm[:, w] = Rb.transpose(1, 2) @ rm[:, w]
+        report["pronate_frames"][h] = int((np.abs(best) > 1e-6).sum())
+        report["pronate_max_deg"][h] = float(np.degrees(np.abs(best).max()))
+    return rm.to(rotmats.dtype), report
+
+
 TORSO = (J["spine1"], J["spine2"], J["spine3"])
 
 
@@ -897,7 +949,8 @@ def lock_part(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, trans
     first-order step out along the SDF's normal; at most ``unsink_passes``); with the object's
     ``surface_points``, lift hands out of the surface it rests on (``resting_surface``;
     ``planes``: its ``resting_planes`` for these frames, when judged over a longer motion); last
-    swing the elbows where that brings a wrist within its range (``swivel_arms``)."""
+    swing the elbows where that brings a wrist within its range (``swivel_arms``), then turn the
+    forearms where that does (``pronate_forearms``)."""
     rm, rep = apply(body, betas, rotmats, transl, obj_rot, obj_transl, lp, lean_torso=lean)
     w = rep.pop("weight")
     moved = [0, 0]
@@ -914,7 +967,8 @@ def lock_part(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, trans
                               planes=planes)
         lifted = rep3["lifted_frames"]
     rm, rep4 = swivel_arms(body, betas, rm, transl)
-    return rm, {**rep, "unsunk_frames": moved, "lifted_frames": lifted, **rep4}
+    rm, rep5 = pronate_forearms(body, betas, rm)
+    return rm, {**rep, "unsunk_frames": moved, "lifted_frames": lifted, **rep4, **rep5}
 
 
 def lock_result(scene, res, cancel=None, settle_gap: float | None = 0.001, support: int = 15,

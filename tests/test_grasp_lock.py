@@ -406,19 +406,11 @@ def test_swivel_brings_a_bent_wrist_back_and_leaves_the_hand_where_it_was():
     stays where it was to a tenth of a millimetre and the elbow keeps its bend; an arm within
     its range is left exactly as it is."""
     from diffgrasp_core.body.joint_range import wrist_excess
-    from diffgrasp_core.data.ik import initial_stance
 
-    from diffgrasp_core.body.model import load_body_model
-
-    body = load_body_model()
     T = 12
-    betas = torch.zeros(1, 10, dtype=torch.float32)
-    transl, _, _ = initial_stance(body, betas)
+    body, betas, transl, rm = _bent_right_arm(T)
     J = fmt.JOINT_INDEX
-    rm = torch.eye(3, dtype=torch.float32).repeat(T, 55, 1, 1)
     rm[:, 0] = axis_angle_to_matrix(torch.tensor([math.pi / 2, 0, 0], dtype=torch.float32))
-    rm[:, J["right_shoulder"]] = axis_angle_to_matrix(torch.tensor([0.0, 0.3, 1.0], dtype=torch.float32))
-    rm[:, J["right_elbow"]] = axis_angle_to_matrix(torch.tensor([0.0, 1.2, 0.0], dtype=torch.float32))
     flex = torch.linspace(1.7, 1.8, T, dtype=torch.float32)  # 97-103 degrees, right hand: +z
     rm[:, fmt.RIGHT_WRIST] = axis_angle_to_matrix(torch.stack([0 * flex, 0 * flex, flex], -1))
     before = wrist_excess(rm.numpy(), "right")
@@ -443,3 +435,49 @@ def test_swivel_brings_a_bent_wrist_back_and_leaves_the_hand_where_it_was():
     ok[:, fmt.RIGHT_WRIST] = torch.eye(3, dtype=torch.float32)
     same, rep2 = grasp_lock.swivel_arms(body, betas, ok, transl)
     assert torch.equal(same, ok) and rep2["swivel_frames"] == [0, 0]
+
+
+def test_pronation_turns_a_sideways_wrist_into_flexion_and_leaves_the_hand_where_it_was():
+    """A right wrist deviated 40 degrees to the ulnar side (past its 30): the forearm turns about
+    its bone and the wrist comes within range, the hand (wrist, rotation, fingers) and the elbow's
+    position stay where they were, the forearm's total twist is unchanged; an arm within range is
+    left exactly as it is."""
+    from diffgrasp_core.body.joint_range import joint_excess, wrist_angles, wrist_excess
+
+    T = 10
+    body, betas, transl, rm = _bent_right_arm(T)
+    J = fmt.JOINT_INDEX
+    dev = torch.linspace(-0.68, -0.72, T, dtype=torch.float32)  # about -40 degrees: ulnar
+    rm[:, fmt.RIGHT_WRIST] = axis_angle_to_matrix(torch.stack([0 * dev, dev, 0 * dev], -1))
+    before = wrist_excess(rm.numpy(), "right")
+    assert before.min() > 8
+    out, rep = grasp_lock.pronate_forearms(body, betas, rm)
+    assert wrist_excess(out.numpy(), "right").max() == 0.0
+    assert rep["pronate_frames"] == [0, T] and 10 < rep["pronate_max_deg"][1] <= grasp_lock.PRONATE_MAX_DEG
+    assert joint_excess("right_elbow", out[:, J["right_elbow"]].numpy()).max() == 0.0
+    o0, o1 = body(rm, betas, transl), body(out, betas, transl)
+    for j in (J["right_elbow"], fmt.RIGHT_WRIST, *fmt.RIGHT_HAND_JOINTS):
+        assert (o0.joints[:, j] - o1.joints[:, j]).norm(dim=-1).max() < 1e-5
+    assert torch.allclose(o0.transforms[:, fmt.RIGHT_WRIST, :3, :3], o1.transforms[:, fmt.RIGHT_WRIST, :3, :3], atol=1e-5)
+    tw0, tw1 = wrist_angles(rm.numpy(), "right")["twist"], wrist_angles(out.numpy(), "right")["twist"]
+    assert np.abs(tw0 - tw1).max() < 1.0
+    ok = rm.clone()
+    ok[:, fmt.RIGHT_WRIST] = torch.eye(3, dtype=torch.float32)
+    same, rep2 = grasp_lock.pronate_forearms(body, betas, ok)
+    assert torch.equal(same, ok) and rep2["pronate_frames"] == [0, 0]
+
+
+def _bent_right_arm(T: int):
+    """The free body standing, its right arm raised forward with the elbow bent (T frames):
+    body, betas, transl, rotmats (T, 55, 3, 3)."""
+    from diffgrasp_core.body.model import load_body_model
+    from diffgrasp_core.data.ik import initial_stance
+
+    body = load_body_model()
+    betas = torch.zeros(1, 10, dtype=torch.float32)
+    transl, _, _ = initial_stance(body, betas)
+    J = fmt.JOINT_INDEX
+    rm = torch.eye(3, dtype=torch.float32).repeat(T, 55, 1, 1)
+    rm[:, J["right_shoulder"]] = axis_angle_to_matrix(torch.tensor([0.0, 0.3, 1.0], dtype=torch.float32))
+    rm[:, J["right_elbow"]] = axis_angle_to_matrix(torch.tensor([0.0, 1.2, 0.0], dtype=torch.float32))
+    return body, betas, transl, rm

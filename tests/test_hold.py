@@ -163,7 +163,7 @@ def test_grid_normals_agree_with_exact():
     assert (np.einsum("ij,ij->i", n_grid, radial) > 0.95).all()
 
 
-@pytest.mark.parametrize("shape", ["cylinder", "bottle", "box", "slab", "ring"])
+@pytest.mark.parametrize("shape", ["cylinder", "bottle", "can", "box", "slab", "ring"])
 def test_closure_holds_from_a_wrist_near_the_object(body, shape):
     """From a wrist pose beside the object with the fingers splayed (not holding), the closure
     (with the generator's grasps as its search) ends in a hand that holds by the hold measure,
@@ -178,6 +178,8 @@ def test_closure_holds_from_a_wrist_near_the_object(body, shape):
         m = trimesh.creation.cylinder(radius=0.03, height=0.18, sections=40)
     elif shape == "bottle":  # 7.2 cm across: the plain power grasp's thumb lies beside the palm; the diagonal one holds
         m = trimesh.creation.cylinder(radius=0.036, height=0.24, sections=48)
+    elif shape == "can":  # 10.4 cm across: only a thumb opposed round the far side from the fingers holds it
+        m = trimesh.creation.cylinder(radius=0.052, height=0.14, sections=56)
     elif shape == "box":
         m = trimesh.creation.box((0.06, 0.08, 0.16))
     elif shape == "slab":
@@ -356,3 +358,25 @@ def test_a_pad_on_an_edge_presses_the_edge_not_the_face_it_nears():
     assert held(np.concatenate([pt, pi]), np.concatenate([dt, di]), lab)
     # the same pads over the top face only: nothing opposes
     assert not held(np.concatenate([pt[8:], pi[8:]]), np.concatenate([dt[8:], di[8:]]), lab[np.r_[8:16, 24:32]])
+
+
+def test_the_opposed_thumb_spreads_in_the_palm_plane_mirrored_for_the_left_hand(body):
+    """``opposed_thumb``: the thumb spreads in the palm's plane, away from the index finger, the
+    same for both hands (mirrored in x); the fingers do not move."""
+    from diffgrasp_core.data.hand import THUMB1, HandGeometry, opposed_thumb
+
+    moves = {}
+    for side in ("left", "right"):
+        hand = HandGeometry(body, np.zeros(10, np.float32), side)
+        flat = hand.local(torch.zeros(1, 15))[0].numpy()
+        opp = hand.opposed(opposed_thumb(side, 0.8)).local(torch.zeros(1, 15))[0].numpy()
+        thumb = np.isin(hand.segment, (14, 15))  # the thumb's two outer segments
+        others = (hand.segment >= 1) & (hand.segment <= 12)  # the four fingers (the palm near the thumb is skinned to it)
+        assert np.abs(opp[others] - flat[others]).max() < 1e-6
+        moves[side] = (opp[thumb] - flat[thumb]).mean(0)
+        assert abs(moves[side][1]) < 0.002 and np.linalg.norm(moves[side]) > 0.02  # in the palm's plane (normal y)
+        index_dir = flat[np.isin(hand.segment, (1, 2, 3))].mean(0) - flat[np.isin(hand.segment, (13,))].mean(0)
+        assert moves[side] @ index_dir < 0  # away from the index finger
+        assert hand.flex_aa(torch.zeros(15)).shape == (15, 3) and THUMB1 == 12
+    mirrored = moves["left"] * np.array([-1.0, 1.0, 1.0])
+    assert np.linalg.norm(mirrored - moves["right"]) < 0.2 * np.linalg.norm(moves["right"])

@@ -83,6 +83,21 @@ def body_excess(poses: np.ndarray) -> np.ndarray:
     return np.concatenate([np.maximum(over, 0.0), wr], 1)
 
 
+def joint_excess(name: str, R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) local rotations of the body joint ``name`` (a key of ``BODY_LIMITS_DEG``) ->
+    (...,) degrees beyond its range (0 within it), read as ``body_excess`` reads it."""
+    from scipy.spatial.transform import Rotation
+
+    R = np.asarray(R, np.float64)
+    order = _ORDER.get(name.split("_", 1)[-1], "XYZ")
+    ang = np.degrees(Rotation.from_matrix(R.reshape(-1, 3, 3)).as_euler(order)).reshape(R.shape[:-2] + (3,))
+    e = np.empty_like(ang)
+    for slot, axis in enumerate(order):
+        e[..., "XYZ".index(axis)] = ang[..., slot]
+    lim = np.array(BODY_LIMITS_DEG[name], float)
+    return np.maximum(np.maximum(e - lim[:, 1], lim[:, 0] - e).max(-1), 0.0)
+
+
 def _twist(R: np.ndarray, axis: np.ndarray) -> np.ndarray:
     """(..., 3, 3) -> (...,) the twist angle (rad) of each rotation about ``axis`` (swing-twist)."""
     from scipy.spatial.transform import Rotation

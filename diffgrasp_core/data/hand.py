@@ -25,6 +25,9 @@ LIMITS = {"index": (1.45, 1.75, 1.2), "middle": (1.45, 1.75, 1.2), "ring": (1.45
 RELAXED = (0.84, 1.08, 0.6)
 PRE_SHAPE = np.array([0.15, 0.15, 0.1] * 4 + [-0.2, 0.1, 0.1])  # the open hand of an approach, thumb out
 CONTACT = 0.0015
+THUMB1 = 12  # the thumb's first joint among the 15
+DIAGONAL_TILT = (-1.0, -0.5)  # rad: the diagonal power grip's roll (``synthesize_grasp``'s tilt)
+OPPOSED_THUMB = 0.8  # rad: its thumb spread wide in the palm's plane for a wide object (``opposed_thumb``)
 
 
 def _side_sign(side: str) -> float:
@@ -83,9 +86,33 @@ class HandGeometry:
         self.palm_centre = palm_side.mean(0)  # on the palm's surface, wrist-local
         self.rest_local = rest
 
+    thumb_opp = None  # the thumb's opposition (``opposed``): None for the flat hand's thumb
+
+    def opposed(self, rotvec) -> "HandGeometry":
+        """This hand with its thumb's first joint turned by ``rotvec`` (wrist-local rotation
+        vector, rad) before it flexes (``flex_aa``): the same geometry, a thumb that can wrap
+        round a wide object from the side opposite the fingers."""
+        import copy
+
+        h = copy.copy(self)
+        h.thumb_opp = None if rotvec is None or not np.any(rotvec) else np.asarray(rotvec, np.float64)
+        return h
+
+    def flex_aa(self, angles) -> torch.Tensor:
+        """(..., 15) flexion angles -> (..., 15, 3) finger axis-angles (``thumb_opp`` included)."""
+        a = torch.as_tensor(angles, dtype=torch.float32)
+        aa = a[..., None] * self.axes
+        if self.thumb_opp is not None:
+            from ..rotations import axis_angle_to_matrix, matrix_to_axis_angle
+
+            opp = axis_angle_to_matrix(torch.as_tensor(self.thumb_opp, dtype=torch.float32))
+            aa = aa.clone()
+            aa[..., THUMB1, :] = matrix_to_axis_angle(opp @ axis_angle_to_matrix(aa[..., THUMB1, :]))
+        return aa
+
     def local(self, angles: torch.Tensor) -> torch.Tensor:
         """(K, 15) flexion angles -> (K, n, 3) hand vertices, wrist-local."""
-        return self.local_aa(angles[..., None] * self.axes)
+        return self.local_aa(self.flex_aa(angles))
 
     def local_aa(self, aa: torch.Tensor) -> torch.Tensor:
         """(K, 15, 3) finger axis-angles -> (K, n, 3) wrist-local hand vertices."""
@@ -235,17 +262,32 @@ def holds_alone(hand: HandGeometry, sdf: SDFGrid, pts: np.ndarray, d: np.ndarray
     return bool(hand_holds_alone(h, pts[None], d[None], hand_parts(hand.body), np.eye(3)[None], grid_normals(sdf))[0])
 
 
+def opposed_thumb(side: str, angle: float) -> np.ndarray:
+    """The wrist-local rotation vector (``HandGeometry.opposed``) that turns the thumb's first joint
+    by ``angle`` (rad) about the palm normal: the thumb spread wider in the palm's plane, away from
+    the index finger (radial abduction; mirrored for the left hand), so that as it flexes it closes
+    round a wide object on the side opposite the fingers."""
+    return np.array([0.0, -_side_sign(side) * angle, 0.0])
+
+
 def synthesize_grasp(hand: HandGeometry, sdf: SDFGrid, extent: np.ndarray, kind: str, approach: np.ndarray,
                      rng: np.random.Generator, tries: int = 6, obstacle=None, height: tuple = (0.4, 0.65),
-                     prefer_hold: bool = False, tilt: tuple = (-0.25, 0.45)) -> Grasp | None:
+                     prefer_hold: bool = False, tilt: tuple = (-0.25, 0.45), thumb: float = 0.0,
+                     hold_check=None) -> Grasp | None:
     """A grasp of ``kind`` ('power', 'top', 'pinch', 'press') for an object standing on z = 0
     with bounding-box ``extent`` (its frame centred in x, y), approached along the horizontal
     unit vector ``approach`` (from the body toward the object, object frame). ``prefer_hold``:
     of the candidates, one that holds by itself (``holds_alone``; not asked of 'press', whose two
     palms hold together) wins over one that only touches. ``tilt`` (rad): the range of the power
     grasp's roll about the palm normal (positive: fingers down; a diagonal grip, fingers up and the
-    thumb round the front, with about -1.0 to -0.4)."""
+    thumb round the front, with about -1.0 to -0.4). ``thumb`` (rad, power grasps): the thumb spread
+    that much wider in the palm's plane before it closes (``opposed_thumb``), so that on a wide object
+    it wraps round the side opposite the fingers (0.8 with the diagonal grip on a 10 cm can).
+    ``hold_check``: (vertices (n, 3) in this function's frame, their signed distances (n,)) ->
+    whether the hand holds, in place of ``holds_alone`` (a caller with exact normals)."""
     up = np.array([0, 0, 1.0])
+    if thumb and kind == "power":
+        hand = hand.opposed(opposed_thumb(hand.side, thumb))
     best = None
     for _ in range(tries):
         a = approach / np.linalg.norm(approach)
@@ -297,13 +339,14 @@ def synthesize_grasp(hand: HandGeometry, sdf: SDFGrid, extent: np.ndarray, kind:
         held = False
         if ok and prefer_hold and kind != "press":
             pts = _to_obj(hand.local(torch.as_tensor(theta, dtype=torch.float32)[None]), R, t)[0].numpy()
-            held = holds_alone(hand, sdf, pts, d_hand)
+            held = hold_check(pts, d_hand) if hold_check is not None else holds_alone(hand, sdf, pts, d_hand)
         score = (ok, held, len(touching) - pen * 1000)
-        g = Grasp(hand.side, R, t, theta[:, None] * joint_axes(hand.side), kind, pen, len(touching))
+        aa = theta[:, None] * joint_axes(hand.side)
+        if hand.thumb_opp is not None:
+            aa[THUMB1] = hand.flex_aa(theta)[THUMB1].double().numpy()
+        g = Grasp(hand.side, R, t, aa, kind, pen, len(touching))
         if best is None or score > best[0]:
             best = (score, g)
         if ok and len(touching) >= 6 and (held or not prefer_hold or kind == "press"):
             break
     return best[1] if best and best[0][0] else None
-
-
