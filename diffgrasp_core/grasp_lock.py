@@ -569,7 +569,7 @@ def _apply(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: 
             # 1. the elbow bends so |shoulder -> wrist| = |shoulder -> target|
             v, u = Ps - Pe, Pw - Pe
             la, lb = v.norm(dim=-1), u.norm(dim=-1)
-            dist = (P_t - Ps).norm(dim=-1).clamp(min=(la - lb).abs() + 1e-5, max=(la + lb) * (1 - 1e-5))
+            dist = soft_reach((P_t - Ps).norm(dim=-1), la + lb).clamp(min=(la - lb).abs() + 1e-5, max=(la + lb) * (1 - 1e-5))
             cos0 = ((v * u).sum(-1) / (la * lb)).clamp(-1, 1)
             cos1 = ((la ** 2 + lb ** 2 - dist ** 2) / (2 * la * lb)).clamp(-1, 1)
             n = torch.cross(v, u, dim=-1)
@@ -603,6 +603,22 @@ def _apply(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: 
             for h, (f, P_t) in targets.items():
                 resid[f.numpy(), h] = (Pn[f, CHAINS[h][3]] - P_t).norm(dim=-1).numpy()
     return rm, resid
+
+
+SOFT_REACH_M = 0.015  # the last this much of an arm's reach is approached softly (``soft_reach``)
+
+
+def soft_reach(dist: torch.Tensor, length: torch.Tensor) -> torch.Tensor:
+    """The shoulder-to-wrist distance the arm IK solves for a target ``dist`` away, for an arm of
+    ``length``: the target's own up to SOFT_REACH_M short of the straight arm, beyond that one
+    that approaches the straight arm smoothly and never reaches it (soft IK). Near full extension
+    the elbow's bend changes without bound for a millimetre of target: a torso that sways a
+    centimetre snapped a straight-held arm between 1 and 30 degrees from one frame to the next.
+    The wrist is then short of the target by at most SOFT_REACH_M / e at the straight arm's reach
+    (5.5 mm); ``lean`` brings such targets within the soft zone where the torso can."""
+    ds = length - SOFT_REACH_M
+    soft = ds + SOFT_REACH_M * (1 - torch.exp(-(dist - ds) / SOFT_REACH_M))
+    return torch.where(dist > ds, soft, dist)
 
 
 SWIVEL_MAX_DEG = 45.0  # the farthest an elbow is swung about its shoulder-wrist line
@@ -720,7 +736,7 @@ TORSO = (J["spine1"], J["spine2"], J["spine3"])
 
 
 def lean(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
-         obj_transl: torch.Tensor, weight: np.ndarray, lp: LockPlan, slack: float = 0.005, max_angle: float = 0.35,
+         obj_transl: torch.Tensor, weight: np.ndarray, lp: LockPlan, slack: float = SOFT_REACH_M, max_angle: float = 0.35,
          window: int = 10, iters: int = 25, tol: float = 0.005) -> tuple[torch.Tensor, int]:
     """Where a fully locked wrist's target is beyond its arm's reach (the model left the body too far
     from where the object goes), the torso leans towards it: small rotations of the three spine

@@ -481,3 +481,27 @@ def _bent_right_arm(T: int):
     rm[:, J["right_shoulder"]] = axis_angle_to_matrix(torch.tensor([0.0, 0.3, 1.0], dtype=torch.float32))
     rm[:, J["right_elbow"]] = axis_angle_to_matrix(torch.tensor([0.0, 1.2, 0.0], dtype=torch.float32))
     return body, betas, transl, rm
+
+
+def test_soft_reach_keeps_the_elbow_from_snapping_near_a_straight_arm():
+    """``soft_reach``: a target nearer than SOFT_REACH_M short of the straight arm is solved as it
+    is; beyond, the solved distance rises smoothly and never reaches the straight arm, so the
+    elbow's bend changes by a bounded amount per millimetre of target (a hard IK's bend changes
+    without bound there), and the wrist falls short by at most SOFT_REACH_M / e at full reach."""
+    la, lb = torch.tensor(0.28, dtype=torch.float64), torch.tensor(0.25, dtype=torch.float64)
+    L = la + lb
+    d = torch.linspace(float(L) - 0.05, float(L) + 0.03, 801, dtype=torch.float64)
+    soft = grasp_lock.soft_reach(d, L)
+    near = d <= L - grasp_lock.SOFT_REACH_M
+    assert torch.equal(soft[near], d[near])
+    assert bool((soft < L).all()) and bool((soft[1:] >= soft[:-1]).all())
+    assert float(L - grasp_lock.soft_reach(L[None], L)[0]) <= grasp_lock.SOFT_REACH_M / math.e + 1e-9
+
+    def bend(x):
+        x = x.clamp(max=float(L) * (1 - 1e-9))
+        return torch.rad2deg(math.pi - torch.acos(((la ** 2 + lb ** 2 - x ** 2) / (2 * la * lb)).clamp(-1, 1)))
+
+    step_mm = float(d[1] - d[0]) * 1000
+    soft_rate = (bend(soft)[1:] - bend(soft)[:-1]).abs().max() / step_mm
+    hard_rate = (bend(d)[1:] - bend(d)[:-1]).abs().max() / step_mm
+    assert soft_rate < 2.0 and hard_rate > 10.0  # degrees of bend per millimetre of target
