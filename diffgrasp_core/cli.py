@@ -5,6 +5,7 @@ import argparse
 import os
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 from .body.model import BodyModelError
@@ -199,17 +200,22 @@ def _check_writable(out: Path) -> None:
         raise RequestError(f"--out {out} {problem}")
 
 
+@contextmanager
 def _ctrl_c_cancels():
-    """A cancel event that Ctrl-C sets (the run stops at its next check, within a second); a
-    second Ctrl-C interrupts at once. Cancelling through the event rather than letting
-    KeyboardInterrupt fly keeps the exit status 130 even when the interrupt would land inside a
-    library's own call into Python."""
+    """A cancel event that Ctrl-C sets while the block runs (the run stops at its next check,
+    within a second); a second Ctrl-C interrupts at once; the previous handler comes back after.
+    Cancelling through the event rather than letting KeyboardInterrupt fly keeps the exit status
+    130 even when the interrupt would land inside a library's own call into Python."""
     import signal
     import threading
 
     event = threading.Event()
-    if not threading_main():
-        return event  # signals reach the main thread only: an embedding caller cancels its own way
+    before = signal.getsignal(signal.SIGINT)
+    # signals reach the main thread only (an embedding caller cancels its own way); an ignored
+    # Ctrl-C stays ignored
+    if threading.current_thread() is not threading.main_thread() or before is not signal.default_int_handler:
+        yield event
+        return
 
     def on_sigint(signum, frame):
         if event.is_set():
@@ -217,15 +223,11 @@ def _ctrl_c_cancels():
             raise KeyboardInterrupt
         event.set()
 
-    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # an ignored Ctrl-C stays ignored
-        signal.signal(signal.SIGINT, on_sigint)
-    return event
-
-
-def threading_main() -> bool:
-    import threading
-
-    return threading.current_thread() is threading.main_thread()
+    signal.signal(signal.SIGINT, on_sigint)
+    try:
+        yield event
+    finally:
+        signal.signal(signal.SIGINT, before)
 
 
 def _cmd_generate(args) -> int:
@@ -238,14 +240,8 @@ def _cmd_generate(args) -> int:
 
         raise RequestError(f"--out must end in .npz, got {out.name}")
     _check_writable(out)
-    import signal
-
-    before = signal.getsignal(signal.SIGINT)
-    try:
-        m = generate(req, progress=_Progress(not args.quiet), cancel=_ctrl_c_cancels())
-    finally:
-        if threading_main():
-            signal.signal(signal.SIGINT, before)
+    with _ctrl_c_cancels() as cancel:
+        m = generate(req, progress=_Progress(not args.quiet), cancel=cancel)
     paths = [m.save(out)]
     for i, alt in enumerate(m.alternatives, 1):
         paths.append(alt.save(out.with_name(f"{out.stem}_{i}.npz")))

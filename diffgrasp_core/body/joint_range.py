@@ -60,6 +60,25 @@ for _k, _v in _LEFT.items():
     BODY_LIMITS_DEG[f"right_{_k}"] = _mirror(_v)
 
 
+def _order(name: str) -> str:
+    return _ORDER.get(name.split("_", 1)[-1], "XYZ")
+
+
+def _euler_xyz(rot, order: str) -> np.ndarray:
+    """A scipy ``Rotation`` (N) -> (N, 3) degrees of its intrinsic ``order`` Euler angles, put
+    back in x, y, z slots."""
+    ang = np.degrees(rot.as_euler(order))
+    e = np.empty_like(ang)
+    for slot, axis in enumerate(order):
+        e[:, "XYZ".index(axis)] = ang[:, slot]
+    return e
+
+
+def _beyond(e: np.ndarray, lim: np.ndarray) -> np.ndarray:
+    """Angles (..., 3) against limits (..., 3, 2) -> (...,) degrees beyond them (0 within)."""
+    return np.maximum(np.maximum(e - lim[..., 1], lim[..., 0] - e).max(-1), 0.0)
+
+
 def body_excess(poses: np.ndarray) -> np.ndarray:
     """poses (T, >=22, 3) local axis-angle -> (T, len(BODY_LIMITS_DEG) + 2) degrees beyond the
     range of each body joint of ``BODY_LIMITS_DEG`` (in its order) and of the two wrists (0 within)."""
@@ -70,17 +89,14 @@ def body_excess(poses: np.ndarray) -> np.ndarray:
     names = list(BODY_LIMITS_DEG)
     ids = [fmt.JOINT_INDEX[n] for n in names]
     e = np.zeros((T, len(ids), 3))
-    for order in set(_ORDER.get(n.split("_", 1)[-1], "XYZ") for n in names):
-        cols = [k for k, n in enumerate(names) if _ORDER.get(n.split("_", 1)[-1], "XYZ") == order]
-        ang = np.degrees(Rotation.from_rotvec(poses[:, [ids[k] for k in cols]].reshape(-1, 3)).as_euler(order))
-        ang = ang.reshape(T, len(cols), 3)
-        for slot, axis in enumerate(order):  # back to x, y, z
-            e[:, cols, "XYZ".index(axis)] = ang[:, :, slot]
+    for order in set(_order(n) for n in names):  # one scipy call per Euler order
+        cols = [k for k, n in enumerate(names) if _order(n) == order]
+        rot = Rotation.from_rotvec(poses[:, [ids[k] for k in cols]].reshape(-1, 3))
+        e[:, cols] = _euler_xyz(rot, order).reshape(T, len(cols), 3)
     lim = np.array([BODY_LIMITS_DEG[n] for n in names], float)  # (J, 3, 2)
-    over = np.maximum(e - lim[None, :, :, 1], lim[None, :, :, 0] - e).max(-1)
     R = Rotation.from_rotvec(poses[:, :22].reshape(-1, 3)).as_matrix().reshape(T, 22, 3, 3)
     wr = np.stack([wrist_excess(R, s) for s in ("left", "right")], 1)
-    return np.concatenate([np.maximum(over, 0.0), wr], 1)
+    return np.concatenate([_beyond(e, lim[None]), wr], 1)
 
 
 def joint_excess(name: str, R: np.ndarray) -> np.ndarray:
@@ -89,13 +105,8 @@ def joint_excess(name: str, R: np.ndarray) -> np.ndarray:
     from scipy.spatial.transform import Rotation
 
     R = np.asarray(R, np.float64)
-    order = _ORDER.get(name.split("_", 1)[-1], "XYZ")
-    ang = np.degrees(Rotation.from_matrix(R.reshape(-1, 3, 3)).as_euler(order)).reshape(R.shape[:-2] + (3,))
-    e = np.empty_like(ang)
-    for slot, axis in enumerate(order):
-        e[..., "XYZ".index(axis)] = ang[..., slot]
-    lim = np.array(BODY_LIMITS_DEG[name], float)
-    return np.maximum(np.maximum(e - lim[:, 1], lim[:, 0] - e).max(-1), 0.0)
+    e = _euler_xyz(Rotation.from_matrix(R.reshape(-1, 3, 3)), _order(name)).reshape(R.shape[:-2] + (3,))
+    return _beyond(e, np.array(BODY_LIMITS_DEG[name], float))
 
 
 def _twist(R: np.ndarray, axis: np.ndarray) -> np.ndarray:
