@@ -524,6 +524,7 @@ class Prepared:
     hand: str
     placement: tuple  # (x, y, heading)
     warnings: list
+    walk: object = None  # locomotion.CarrierPath where the body walks with the object, else None
 
 
 def prepare(req: GraspRequest) -> Prepared:
@@ -591,15 +592,48 @@ def prepare(req: GraspRequest) -> Prepared:
     mv15 = _moving_mask(R15, tr15)
     dist = np.linalg.norm(c[:, :2] - [x, y], axis=1)
     far = float(dist[mv15].max()) if mv15.any() else float(dist.max())
+    walk = None
     if far > REACH:
-        hint = ("pin a start near the object's path (--start X,Y,HEADING; in Blender, a Start Empty)"
-                if req.start is not None else
-                "the body does not walk: keep the moving object within about a metre of one standing place, "
-                "or split the clip")
-        raise RequestError(f"the object moves {far:.2f} m from the body's start (pelvis at {x:.2f}, {y:.2f}), farther "
-                           f"than any reach (~{REACH:g} m): {hint}")
+        walk, (x, y, heading) = _walking_path(req, t15, R15, tr15, centroid, c, mv15, hand)
     return Prepared(frames, R, t, times, t15, R15, tr15, g, origin_shift, betas, gender, hand, (x, y, heading),
-                    warnings)
+                    warnings, walk)
+
+
+def _walking_path(req: GraspRequest, t15, R15, tr15, centroid, c, mv15, hand):
+    """The object goes farther than a standing body reaches: the body walks with it
+    (``locomotion``). Returns (path, start placement); RequestError where no walking person could
+    follow (too fast, or a pinned start out of reach of where the object is first taken)."""
+    from . import locomotion
+
+    speed, at = locomotion.sustained_speed(t15, c)
+    if speed > locomotion.MAX_SPEED:
+        raise RequestError(f"the object travels at {speed:.1f} m/s for {locomotion.SUSTAIN_S:g} s from {at:.1f} s "
+                           f"into the clip: faster than a person carrying it walks (at most ~{locomotion.MAX_SPEED:g} "
+                           "m/s); slow its path (more frames between its keys), or check the scene's scale")
+    f0 = int(np.argmax(mv15)) if mv15.any() else 0
+    d0 = np.linalg.norm(c[:, :2] - c[f0, :2], axis=1)
+    beyond = np.flatnonzero((d0 > locomotion.WALK_START_M + 0.2) & (np.arange(len(c)) > f0))
+    k = int(beyond[0]) if len(beyond) else len(c)  # the part of the path before the walk
+    if req.start is not None:
+        x, y, heading = (float(v) for v in _numbers(req.start, "start (x, y, heading radians from +x)", 3))
+        near = float(np.linalg.norm(c[f0, :2] - [x, y]))
+        if near > REACH:
+            raise RequestError(f"the object is first taken {near:.2f} m from the body's start (pelvis at {x:.2f}, "
+                               f"{y:.2f}), farther than any reach (~{REACH:g} m): pin a start near where the object "
+                               "first moves (--start X,Y,HEADING; in Blender, a Start Empty)")
+    else:
+        x, y, heading = choose_placement(R15[:k], tr15[:k], centroid,
+                                         lateral={"auto": 0.0, "left": HAND_SIDE, "right": -HAND_SIDE}[hand])
+    path = locomotion.carrier_path(t15, c, (x, y, heading))
+    Rf, o = path.frame(t15)
+    cc = np.einsum("tji,tj->ti", Rf, c - o)
+    lag = np.linalg.norm(cc[:, :2] - [x, y], axis=1)
+    worst = int(np.argmax(np.where(mv15, lag, 0)))
+    if lag[worst] > REACH:
+        raise RequestError(f"a walking body cannot keep the object within reach: {lag[worst]:.2f} m from the pelvis "
+                           f"at {t15[worst]:.1f} s (the object's path turns or speeds up faster than a person "
+                           "carrying it can follow); smooth its path, or split the clip")
+    return path, (x, y, heading)
 
 
 def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None = None) -> GraspMotion:
@@ -625,6 +659,16 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
     if ident_gender != gender and baseline is None:
         warnings.append(f"the model was trained on {', '.join(trained_genders)} bodies only: its identity input "
                         f"is set to neutral (the {gender} body is still used for skinning and guidance)")
+    walk = p.walk
+    R_world, t_world = R, t
+    if walk is not None:  # everything up to the world's motion in the frame that walks with the body
+        from . import locomotion
+
+        locomotion.plan_walk(walk, body, betas)
+        R15, tr15 = walk.to_carrier(R15, tr15, t15)
+        R, t = walk.to_carrier(R, t, times)
+        warnings.append(f"the object travels {walk.object_travel_m:.1f} m: the body walks with it "
+                        f"({walk.travel_m:.1f} m, {len(walk.steps)} steps)")
     check_cancel(cancel)
     timings["prepare"] = time.perf_counter() - t_start
     t1 = time.perf_counter()
@@ -682,6 +726,17 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
         m.seed, m.score = seeds[i], scores[i]
         m.warnings = list(warnings) + m.warnings
         motions.append(m)
+    if walk is not None:
+        report(0.92, "walking")
+        t1 = time.perf_counter()
+        J0 = body.rest_joints(torch.as_tensor(betas, dtype=body.v_template.dtype)[None])[0, 0].double().numpy()
+        for m in motions:
+            check_cancel(cancel)
+            poses, m.trans = walk.body_to_world(m.poses.reshape(len(times), -1, 3), m.trans, J0, times)
+            poses, _ = locomotion.walk_legs(body, betas, poses, m.trans, walk, times)
+            m.poses = poses.reshape(len(times), -1)
+            m.object_poses[:, :3, :3], m.object_poses[:, :3, 3] = R_world, t_world
+        timings["walk"] = time.perf_counter() - t1
     report(0.93, "metrics")
     t1 = time.perf_counter()
     best = motions[0]

@@ -418,3 +418,41 @@ def wrist_range(poses: np.ndarray) -> dict[str, float]:
     R = axis_angle_to_matrix(torch.as_tensor(np.asarray(poses, np.float64).reshape(len(poses), -1, 3))).numpy()
     ex = np.stack([wrist_excess(R, s) for s in ("left", "right")], 1)  # (T, 2)
     return {"wrist_out_of_range_pct": float((ex > 0).mean() * 100), "wrist_excess_max_deg": float(ex.max(initial=0.0))}
+
+
+# --- walking ---
+STEP_LIFT_M = 0.03  # m: an ankle this far above its planted height has lifted (a step)
+PLANTED_M = 0.01  # m: an ankle or toe within this of its planted height stands
+LEG_JOINTS = (1, 2, 4, 5, 7, 8, 10, 11)  # hips, knees, ankles, feet (SMPL-X body joint order)
+
+
+def walking_metrics(joints: np.ndarray, fps: float, pelvis: int = 0,
+                    feet: tuple = ((7, 10), (8, 11))) -> dict[str, float]:
+    """Steps, strides and planted feet of a motion, from its joints (T, J, 3), world z-up, at fps.
+    - steps: foot lift-offs (an ankle more than STEP_LIFT_M above its planted height, the 5th
+      percentile of its height);
+    - stride_m: median horizontal distance between one foot's consecutive plants (its positions
+      at the middle of each planted run); 0 without two plants of one foot;
+    - foot_skate_planted_mm_s: mean horizontal speed of the ankles and toes over consecutive
+      frames where the foot stands (its ankle within PLANTED_M of its planted height);
+    - pelvis_travel_m: the pelvis's horizontal path length.
+    ``feet``: (ankle, toe) joint indices of each foot (SMPL-X by default)."""
+    jts = np.asarray(joints, np.float64)
+    steps, skate, strides = 0, [], []
+    for a, toe in feet:
+        z = jts[:, a, 2]
+        base = np.percentile(z, 5)
+        lifted = z > base + STEP_LIFT_M
+        steps += len(_runs(lifted))
+        plants = [(s + e) // 2 for s, e in _runs(~lifted)]
+        strides += [float(np.linalg.norm(jts[j, a, :2] - jts[i, a, :2])) for i, j in zip(plants[:-1], plants[1:])]
+        planted = z < base + PLANTED_M
+        both = planted[1:] & planted[:-1]
+        for k in (a, toe):
+            sp = np.linalg.norm(np.diff(jts[:, k, :2], axis=0), axis=-1) * fps
+            skate.append(sp[both])
+    skate = np.concatenate(skate) if skate else np.zeros(0)
+    travel = float(np.linalg.norm(np.diff(jts[:, pelvis, :2], axis=0), axis=-1).sum()) if len(jts) > 1 else 0.0
+    return {"steps": float(steps), "stride_m": float(np.median(strides)) if strides else 0.0,
+            "foot_skate_planted_mm_s": float(skate.mean() * 1000) if len(skate) else 0.0,
+            "pelvis_travel_m": travel}

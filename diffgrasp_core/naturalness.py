@@ -21,24 +21,22 @@ z-up. Definitions:
   is within 45 cm of the chest.
 - mouth_cm: when the object comes within 30 cm of the mouth, the closest the mouth gets to its
   surface (NaN otherwise); the mouth is a point on the lips from the eyes and the head's pose.
-- steps: foot lift-offs (an ankle more than 3 cm above its planted height);
-  foot_skate_planted_mm_s: horizontal speed of the ankles and toes while planted (within 1 cm
-  of their planted height).
+- pops_upper_body: the same, over the trunk, neck, head and arms only (a stepping knee bends
+  faster than the standing data's threshold; walking legs are judged by the walking metrics);
+- steps, stride_m, foot_skate_planted_mm_s, pelvis_travel_m: ``metrics.walking_metrics``.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from .body import smplx_format as fmt
-from .metrics import MotionGeometry, need_hand_frames
+from .metrics import LEG_JOINTS, MotionGeometry, need_hand_frames, walking_metrics
 
 J = fmt.JOINT_INDEX
 REST_FIRST_S = 0.3
 NEAR_M = 0.10
 POP_RAD_S2 = 50.0  # rad/s^2: 2.5x the largest in 100 ground-truth clips (19.6; docs/EVALUATION.md)
 MOUTH_OFFSET = np.array([0.0, -0.065, 0.03])  # lips from the eyes' midpoint, head frame (y up, z forward)
-LIFT_M = 0.03
-PLANT_M = 0.01
 
 
 def global_rotations(poses: np.ndarray) -> np.ndarray:
@@ -147,6 +145,8 @@ def naturalness_metrics(m: MotionGeometry) -> dict[str, float]:
     # pops
     acc = angular_acceleration(m.poses, fps)
     out["pops"] = float((acc.max(1) > POP_RAD_S2).sum()) if len(acc) else 0.0
+    upper = np.setdiff1d(np.arange(acc.shape[1]) if len(acc) else np.arange(22), LEG_JOINTS)
+    out["pops_upper_body"] = float((acc[:, upper].max(1) > POP_RAD_S2).sum()) if len(acc) else 0.0
     out["ang_acc_p99"] = float(np.percentile(acc, 99)) if len(acc) else 0.0
 
     # elbow flexion near the body
@@ -170,22 +170,10 @@ def naturalness_metrics(m: MotionGeometry) -> dict[str, float]:
         out["mouth_cm"] = float(max(m.sdf(local).min(), 0.0) * 100)
 
     # steps and planted feet
-    steps, skate = 0, []
-    for a, toe in ((J["left_ankle"], J["left_foot"]), (J["right_ankle"], J["right_foot"])):
-        z = jts[:, a, 2]
-        base = np.percentile(z, 5)
-        steps += _runs(z > base + LIFT_M)
-        planted = (z < base + PLANT_M)
-        both = planted[1:] & planted[:-1]
-        for k in (a, toe):
-            sp = np.linalg.norm(np.diff(jts[:, k, :2], axis=0), axis=-1) * fps
-            skate.append(sp[both])
-    skate = np.concatenate(skate)
-    out["steps"] = float(steps)
-    out["foot_skate_planted_mm_s"] = float(skate.mean() * 1000) if len(skate) else 0.0
+    out.update(walking_metrics(jts, fps, feet=((J["left_ankle"], J["left_foot"]), (J["right_ankle"], J["right_foot"]))))
     return out
 
 
 NATURAL_KEYS = ("reach_start_cm", "reach_peak_frac", "gaze_deg", "lean_back_deg", "joint_out_of_range_pct",
-                "joint_excess_max_deg", "pops", "ang_acc_p99", "elbow_flex_deg", "mouth_cm", "steps",
-                "foot_skate_planted_mm_s")
+                "joint_excess_max_deg", "pops", "pops_upper_body", "ang_acc_p99", "elbow_flex_deg", "mouth_cm", "steps",
+                "foot_skate_planted_mm_s", "stride_m", "pelvis_travel_m")

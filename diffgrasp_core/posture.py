@@ -266,7 +266,7 @@ def plant_feet(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.T
                ) -> tuple[torch.Tensor, dict]:
     """rotmats (T, 55, 3, 3) with standing feet held still (module doc). Returns rotmats and
     {"planted_frames": [left, right]}."""
-    from .rotations import axis_angle_to_matrix, matrix_to_quaternion, quaternion_to_matrix, rot_between, slerp
+    from .rotations import matrix_to_quaternion, quaternion_to_matrix, slerp
 
     dt = torch.float64
     rm = rotmats.to(dt).clone()
@@ -279,7 +279,6 @@ def plant_feet(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.T
     rest = body.rest_joints(betas.reshape(1, -1).to(bdt))[0].to(dt)
     report = {"planted_frames": [0, 0]}
     for k, (side, (hip, knee, ankle, _)) in enumerate(LEGS.items()):
-        straight = float((rest[ankle] - rest[hip]).norm())  # hip-ankle distance with the knee at 0: no further
         runs = stand_runs(P[:, ankle, 2].numpy(), P[:, ankle, :2].numpy(), fps)
         if not runs:
             continue
@@ -299,26 +298,39 @@ def plant_feet(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.T
                     goal_q[t] = slerp(q0[None], q1[None], torch.tensor([[wt]], dtype=dt))[0]
         f = torch.as_tensor(np.flatnonzero(w > 0))
         report["planted_frames"][k] = int((w >= 1).sum())
-        Gp, Gh, Gk = G[f, J["pelvis"]], G[f, hip], G[f, knee]
-        Ph, Pk, Pa = P[f, hip], P[f, knee], P[f, ankle]
-        target = goal_p[f]
-        # the knee bends about its hinge (the thigh's x axis) so |hip -> ankle| matches
-        v, u = Ph - Pk, Pa - Pk
-        la, lb = v.norm(dim=-1), u.norm(dim=-1)
-        d = (target - Ph).norm(dim=-1).clamp(min=(la - lb).abs() + 1e-5,
-                                             max=(la + lb).clamp(max=straight) * (1 - 1e-5))
-        ang0 = torch.acos(((v * u).sum(-1) / (la * lb)).clamp(-1, 1))
-        ang1 = torch.acos(((la ** 2 + lb ** 2 - d ** 2) / (2 * la * lb)).clamp(-1, 1))
-        axis = Gh[:, :, 0]  # the knee's hinge: + bends the shin back
-        Rb = axis_angle_to_matrix(axis * (ang0 - ang1)[:, None])
-        Gk1 = Rb @ Gk
-        Pa1 = Pk + torch.einsum("tij,tj->ti", Rb, u)
-        Rs = rot_between(Pa1 - Ph, target - Ph)  # the hip swings the leg onto the target
-        Gh2, Gk2 = Rs @ Gh, Rs @ Gk1
-        rm[f, hip] = Gp.transpose(1, 2) @ Gh2
-        rm[f, knee] = Gh2.transpose(1, 2) @ Gk2
-        rm[f, ankle] = Gk2.transpose(1, 2) @ quaternion_to_matrix(goal_q[f])
+        leg_ik(rm, G, P, rest, side, f, goal_p[f], quaternion_to_matrix(goal_q[f]))
     return rm.to(rotmats.dtype), report
+
+
+def leg_ik(rm: torch.Tensor, G: torch.Tensor, P: torch.Tensor, rest: torch.Tensor, side: str, f: torch.Tensor,
+           target: torch.Tensor, ankle_R: torch.Tensor) -> None:
+    """Two-bone leg IK on frames ``f``, in place on local rotations ``rm`` (T, 55, 3, 3): the
+    knee bends about its hinge (the thigh's x axis) so the hip-ankle distance matches, the hip
+    swings the leg so the ankle lands on ``target`` (F, 3), the ankle turns to the global
+    rotation ``ankle_R`` (F, 3, 3). ``G``/``P`` are the forward kinematics' global rotations and
+    joint positions of ``rm`` (T, 55, ...); ``rest`` the rest joints. The pelvis does not move;
+    a target beyond the straight leg is reached as far as it goes."""
+    from .rotations import axis_angle_to_matrix, rot_between
+
+    hip, knee, ankle, _ = LEGS[side]
+    straight = float((rest[ankle] - rest[hip]).norm())  # hip-ankle distance with the knee at 0: no further
+    Gp, Gh, Gk = G[f, J["pelvis"]], G[f, hip], G[f, knee]
+    Ph, Pk, Pa = P[f, hip], P[f, knee], P[f, ankle]
+    v, u = Ph - Pk, Pa - Pk
+    la, lb = v.norm(dim=-1), u.norm(dim=-1)
+    d = (target - Ph).norm(dim=-1).clamp(min=(la - lb).abs() + 1e-5,
+                                         max=(la + lb).clamp(max=straight) * (1 - 1e-5))
+    ang0 = torch.acos(((v * u).sum(-1) / (la * lb)).clamp(-1, 1))
+    ang1 = torch.acos(((la ** 2 + lb ** 2 - d ** 2) / (2 * la * lb)).clamp(-1, 1))
+    axis = Gh[:, :, 0]  # the knee's hinge: + bends the shin back
+    Rb = axis_angle_to_matrix(axis * (ang0 - ang1)[:, None])
+    Gk1 = Rb @ Gk
+    Pa1 = Pk + torch.einsum("tij,tj->ti", Rb, u)
+    Rs = rot_between(Pa1 - Ph, target - Ph)  # the hip swings the leg onto the target
+    Gh2, Gk2 = Rs @ Gh, Rs @ Gk1
+    rm[f, hip] = Gp.transpose(1, 2) @ Gh2
+    rm[f, knee] = Gh2.transpose(1, 2) @ Gk2
+    rm[f, ankle] = Gk2.transpose(1, 2) @ ankle_R.to(rm.dtype)
 
 
 def plant_pass(scene, res, cancel=None) -> None:
