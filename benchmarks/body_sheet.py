@@ -41,7 +41,7 @@ def _load(spec: str):
         load_object(parts[1]), label
 
 
-def render_row(spec: str, frames_n: int, res: int, tmp: Path, k: int) -> list[tuple[Path, str]]:
+def render_row(spec: str, frames_n: int, res: int, tmp: Path, k: int, at=None) -> list[tuple[Path, str]]:
     import bpy
 
     from diffgrasp_core.api import get_body, motion_geometry
@@ -51,7 +51,7 @@ def render_row(spec: str, frames_n: int, res: int, tmp: Path, k: int) -> list[tu
     poses, trans, betas, P, g, label = _load(spec)
     body = get_body(None, "neutral")
     T = len(poses)
-    pick = np.linspace(0, T - 1, frames_n).round().astype(int)
+    pick = np.clip(np.asarray(at, int), 0, T - 1) if at else np.linspace(0, T - 1, frames_n).round().astype(int)
     mg = motion_geometry(body, poses[pick], trans[pick], betas, g, P[pick, :3, :3], P[pick, :3, 3])
     G = global_rotations(poses[pick])
     J = fmt.JOINT_INDEX
@@ -96,9 +96,11 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--frames", type=int, default=6)
     ap.add_argument("--res", type=int, default=220)
+    ap.add_argument("--at", default=None, help="these frames (comma-separated motion frame indices) instead")
     args = ap.parse_args(argv)
+    at = [int(f) for f in args.at.split(",")] if args.at else None
     with tempfile.TemporaryDirectory() as td:
-        rows = [render_row(s, args.frames, args.res, Path(td), k) for k, s in enumerate(args.motions)]
+        rows = [render_row(s, args.frames, args.res, Path(td), k, at) for k, s in enumerate(args.motions)]
         write_sheet(rows, args.out, height=1.85)
     return 0
 

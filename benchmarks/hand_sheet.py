@@ -62,7 +62,8 @@ def _mesh_object(name, verts, faces, color):
     return ob
 
 
-def render_motion(npz: str, mesh_path: str, frames_n: int, res: int, tmp: Path, tag: str) -> list[tuple[Path, str]]:
+def render_motion(npz: str, mesh_path: str, frames_n: int, res: int, tmp: Path, tag: str, at=None
+                  ) -> list[tuple[Path, str]]:
     import bpy
     import torch
 
@@ -78,7 +79,7 @@ def render_motion(npz: str, mesh_path: str, frames_n: int, res: int, tmp: Path, 
     T = len(P)
     need = need_hand_frames(P[:, :3, :3], P[:, :3, 3])
     cand = np.flatnonzero(need) if need.any() else np.arange(T)
-    pick = cand[np.linspace(0, len(cand) - 1, frames_n).round().astype(int)]
+    pick = np.clip(np.asarray(at, int), 0, T - 1) if at else cand[np.linspace(0, len(cand) - 1, frames_n).round().astype(int)]
     mg = motion_geometry(body, z["poses"].reshape(T, 55, 3)[pick], z["trans"][pick], z["betas"], g,
                          P[pick, :3, :3], P[pick, :3, 3], cached_sdf(g))
     locs = [mg.to_object(mg.vertices[:, ids]) for ids in mg.hand_ids]
@@ -130,14 +131,16 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--res", type=int, default=240)
+    ap.add_argument("--at", default=None, help="these frames (comma-separated motion frame indices) instead")
     args = ap.parse_args(argv)
+    at = [int(f) for f in args.at.split(",")] if args.at else None
     rows = []
     with tempfile.TemporaryDirectory() as td:
         for k, spec in enumerate(args.motions):
             parts = spec.split(":")
             npz, mesh = parts[0], parts[1]
             tag = parts[2] if len(parts) > 2 else Path(npz).stem
-            rows.append(render_motion(npz, mesh, args.frames, args.res, Path(td), tag))
+            rows.append(render_motion(npz, mesh, args.frames, args.res, Path(td), tag, at))
         write_sheet(rows, args.out, height=1.75)
     return 0
 

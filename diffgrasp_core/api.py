@@ -662,7 +662,7 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
     walk = p.walk
     R_world, t_world = R, t
     if walk is not None:  # everything up to the world's motion in the frame that walks with the body
-        from . import locomotion
+        from . import locomotion, walking
 
         locomotion.plan_walk(walk, body, betas)
         R15, tr15 = walk.to_carrier(R15, tr15, t15)
@@ -733,7 +733,8 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
         for m in motions:
             check_cancel(cancel)
             poses, m.trans = walk.body_to_world(m.poses.reshape(len(times), -1, 3), m.trans, J0, times)
-            poses, _ = locomotion.walk_legs(body, betas, poses, m.trans, walk, times)
+            poses, _ = walking.walk_legs(body, betas, poses, m.trans, walk, times)
+            poses, _ = walking.walk_upper(body, betas, poses, m.trans, walk, times, R_world, t_world, sdf)
             m.poses = poses.reshape(len(times), -1)
             m.object_poses[:, :3, :3], m.object_poses[:, :3, 3] = R_world, t_world
         timings["walk"] = time.perf_counter() - t1

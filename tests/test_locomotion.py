@@ -168,3 +168,98 @@ def test_bundled_model_carries_a_box_four_metres_walking():
     assert k["floor_penetration_mm"] <= 10.0
     assert k["hold_ratio"] >= 0.95
     assert np.allclose(m.object_poses[:, :3, 3], _carry_request(4.0, 4.0).matrices[:, :3, 3], atol=1e-6)
+
+
+def _walked_stand(body, dist=4.0, speed=1.0):
+    """A standing body (arms lowered to the sides) carried along a straight carry's path and
+    stepped by ``walk_legs``: (poses (T, 55, 3), trans (T, 3), path, times) at 15 Hz."""
+    import torch
+
+    from diffgrasp_core import walking
+
+    t, c = _straight_carry(dist=dist, speed=speed)
+    p = locomotion.plan_walk(locomotion.carrier_path(t, c, (-0.5, 0.0, 0.0)), body, np.zeros(10))
+    from scipy.spatial.transform import Rotation
+
+    T = len(t)
+    poses = np.zeros((T, 55, 3))
+    # upright (SMPL-X is y-up) and facing +x, the path's heading at the start
+    poses[:, 0] = (Rotation.from_euler("z", 90, degrees=True) * Rotation.from_euler("x", 90, degrees=True)).as_rotvec()
+    poses[:, 16, 2], poses[:, 17, 2] = -1.2, 1.2  # the arms down (about z: the left -, the right +)
+    J0 = body.rest_joints(torch.zeros(1, 10, dtype=body.v_template.dtype))[0].double().numpy()
+    P = _joints(body, poses[:1], np.zeros((1, 3)))[0]
+    trans = np.tile([-0.5 - P[0, 0], -P[0, 1], 0.08 - P[7, 2]], (T, 1))  # the pelvis over the start, ankles 8 cm up
+    poses, trans = p.body_to_world(poses, trans, J0[0], t)
+    poses, _ = walking.walk_legs(body, np.zeros(10), poses, trans, p, t)
+    return poses, trans, p, t, c
+
+
+def _joints(body, poses, trans):
+    import torch
+
+    from diffgrasp_core.rotations import axis_angle_to_matrix
+
+    with torch.no_grad():
+        return body(axis_angle_to_matrix(torch.as_tensor(poses, dtype=torch.float32)), torch.zeros(1, 10),
+                    torch.as_tensor(trans, dtype=torch.float32)).joints.double().numpy()
+
+
+def test_free_arms_swing_against_the_legs_and_the_head_looks_ahead():
+    from diffgrasp_core import walking
+    from diffgrasp_core.api import get_body
+    from diffgrasp_core.geometry import cached_sdf, object_from_arrays
+    import trimesh
+
+    body = get_body(None, "neutral")
+    poses, trans, p, t, c = _walked_stand(body)
+    box = trimesh.creation.box((0.2, 0.2, 0.2))
+    sdf = cached_sdf(object_from_arrays(box.vertices, box.faces))
+    T = len(t)
+    R = np.tile(np.eye(3), (T, 1, 1))
+    far = c + [0.0, 3.0, 0.0]  # the object 3 m to the side: both hands free
+    out, rep = walking.walk_upper(body, np.zeros(10), poses, trans, p, t, R, far, sdf)
+    P0, P1 = _joints(body, poses, trans), _joints(body, out, trans)
+    mid = walking.walking_weight(p, t) >= 0.99
+    assert mid.sum() > 20
+    fwd = np.array([1.0, 0.0])  # the carry goes along +x
+    lead = (P1[:, 8, :2] - P1[:, 7, :2]) @ fwd  # > 0: the right foot leads
+    for wrist, sign in ((20, 1.0), (21, -1.0)):  # the left arm forward as the right foot leads, and back
+        swing = (P1[:, wrist, :2] - P1[:, 0, :2]) @ fwd - (P0[:, wrist, :2] - P0[:, 0, :2]) @ fwd
+        r = np.corrcoef(swing[mid], sign * lead[mid])[0, 1]
+        assert r > 0.8
+        assert 0.05 < np.abs(swing[mid]).max() < 0.35  # metres at the wrist: a swing, not a flail
+    assert min(rep["swing_deg"]) > 10
+    still = ~(walking.walking_weight(p, t) > 0)
+    assert np.allclose(out[still], poses[still])  # standing frames are untouched
+    # the head: its forward direction within 30 degrees of the heading, pitched down, mid-walk
+    from diffgrasp_core.posture import look_at  # noqa: F401  (the head turns by it)
+    import torch
+
+    from diffgrasp_core.rotations import axis_angle_to_matrix
+
+    rest = body.rest_joints(torch.zeros(1, 10, dtype=body.v_template.dtype))[0]
+    ahead = mid & (t < p.stretches[-1][1] - walking.PUT_DOWN_S)  # before it turns to the put-down place
+    rm = axis_angle_to_matrix(torch.as_tensor(out[ahead], dtype=rest.dtype))
+    _, A = body.forward_kinematics(rm[:, :22], rest[None, :22].expand(int(ahead.sum()), -1, -1))
+    face = A[:, 15, :3, 2].double().numpy()
+    yaw = np.degrees(np.arctan2(face[:, 1], face[:, 0]))
+    assert np.abs(yaw).max() < 30 and (face[:, 2] < 0).mean() > 0.9
+
+
+def test_a_hand_that_holds_does_not_swing():
+    from diffgrasp_core import walking
+    from diffgrasp_core.api import get_body
+    from diffgrasp_core.geometry import cached_sdf, object_from_arrays
+    import trimesh
+
+    body = get_body(None, "neutral")
+    poses, trans, p, t, c = _walked_stand(body)
+    P0 = _joints(body, poses, trans)
+    ball = trimesh.creation.icosphere(radius=0.05)
+    sdf = cached_sdf(object_from_arrays(ball.vertices, ball.faces))
+    T = len(t)
+    at_right = P0[:, 21] + [0.0, 0.0, -0.06]  # the ball against the right wrist
+    out, rep = walking.walk_upper(body, np.zeros(10), poses, trans, p, t, np.tile(np.eye(3), (T, 1, 1)), at_right, sdf)
+    P1 = _joints(body, out, trans)
+    assert rep["swing_deg"][1] == 0.0 and rep["swing_deg"][0] > 10
+    assert np.abs(P1[:, 21] - P0[:, 21]).max() < 1e-4  # the holding hand stays where it holds
