@@ -41,7 +41,8 @@ def _load(spec: str):
         load_object(parts[1]), label
 
 
-def render_row(spec: str, frames_n: int, res: int, tmp: Path, k: int, at=None) -> list[tuple[Path, str]]:
+def render_row(spec: str, frames_n: int, res: int, tmp: Path, k: int, at=None, view: str = "side"
+               ) -> list[tuple[Path, str]]:
     import bpy
 
     from diffgrasp_core.api import get_body, motion_geometry
@@ -81,8 +82,13 @@ def render_row(spec: str, frames_n: int, res: int, tmp: Path, k: int, at=None) -
             tv = np.array([c0 + a * s * fwd + b * s * lat for a in (-1, 1) for b in (-1, 1)])
             tv[:, 2] = table_z - 0.005
             _mesh_object("table", tv, [(0, 1, 3, 2)], (0.6, 0.6, 0.55, 1))
-        _look_at(cam, pel + [0, 0, 0.25], pel + 2.6 * lat + 0.8 * fwd + [0, 0, 0.45])
-        cam.data.lens = 40
+        if view in ("head", "profile"):  # the head and what it meets, from in front and to one side / the side
+            head = mg.joints[i, J["head"]]
+            _look_at(cam, head, head + (0.55 * fwd + 0.45 * lat if view == "head" else 0.7 * lat) + [0, 0, 0.1])
+            cam.data.lens = 35
+        else:
+            _look_at(cam, pel + [0, 0, 0.25], pel + 2.6 * lat + 0.8 * fwd + [0, 0, 0.45])
+            cam.data.lens = 40
         p = tmp / f"r{k}_{i}.png"
         sc.render.filepath = str(p)
         bpy.ops.render.render(write_still=True)
@@ -97,10 +103,13 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=6)
     ap.add_argument("--res", type=int, default=220)
     ap.add_argument("--at", default=None, help="these frames (comma-separated motion frame indices) instead")
+    ap.add_argument("--view", choices=("side", "head", "profile"), default="side",
+                    help="side: the whole body from its side; head: a close-up of the head from in front and "
+                         "to one side; profile: the head from its side")
     args = ap.parse_args(argv)
     at = [int(f) for f in args.at.split(",")] if args.at else None
     with tempfile.TemporaryDirectory() as td:
-        rows = [render_row(s, args.frames, args.res, Path(td), k, at) for k, s in enumerate(args.motions)]
+        rows = [render_row(s, args.frames, args.res, Path(td), k, at, args.view) for k, s in enumerate(args.motions)]
         write_sheet(rows, args.out, height=1.85)
     return 0
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 COLS = [("reach_start_cm", "{:.1f}"), ("reach_peak_frac", "{:.2f}"), ("gaze_deg", "{:.0f}"), ("lean_back_deg", "{:.1f}"),
+        ("lean_side_deg", "{:.1f}"),
         ("joint_out_of_range_pct", "{:.2f}"), ("joint_excess_max_deg", "{:.0f}"), ("pops", "{:.2f}"),
         ("ang_acc_p99", "{:.0f}"), ("elbow_flex_deg", "{:.0f}"), ("mouth_cm", "{:.1f}"), ("steps", "{:.2f}"),
         ("foot_skate_planted_mm_s", "{:.1f}"), ("jerk", "{:.1f}"), ("hold_ratio", "{:.3f}"), ("contact_f1", "{:.3f}"),

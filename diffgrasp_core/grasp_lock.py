@@ -993,7 +993,9 @@ def lock_result(scene, res, cancel=None, settle_gap: float | None = 0.001, suppo
     returns each candidate's plan (for the request's frames). ``close_fingers``: each held
     segment's hand is closed on the object with opposition first (``finger_closure``);
     ``upright``: after planning (on the motion as sampled), the trunk is set upright
-    (``posture.upright``) before the arms are solved onto the grasps."""
+    (``posture.upright``) before the arms are solved onto the grasps; where the locked hands then
+    bring the object to the mouth, the trunk, neck and head meet its rim (``posture.to_mouth``) and the
+    arms are solved again from there."""
     plans = []
     closer = None
     if close_fingers:
@@ -1008,8 +1010,25 @@ def lock_result(scene, res, cancel=None, settle_gap: float | None = 0.001, suppo
             from .posture import upright as set_upright
 
             res.rotmats[i], _ = set_upright(res.rotmats[i])
+        sampled = res.rotmats[i].clone()
         res.rotmats[i], _ = lock(scene.body, scene.betas, res.rotmats[i], res.transl[i], scene.obj_rot,
                                  scene.obj_transl, scene.sdf, lp, lean=lean, surface_points=scene.geom.surface_points,
                                  cancel=cancel)
+        if upright:  # where the locked hands bring the object to the mouth, the head meets it, and the arms
+            # are solved again onto the grasps from the trunk that bent (the lock's lean kept)
+            from .posture import MOUTH_JOINTS, rim_points, to_mouth
+
+            centre = (scene.obj_transl.double() + scene.obj_rot.double() @ torch.as_tensor(
+                np.asarray(scene.geom.centroid, np.float64))).numpy()
+            rim = rim_points(scene.geom.surface_points, scene.obj_rot[0].double().numpy())
+            bent, n = to_mouth(scene.body, scene.betas, res.rotmats[i], res.transl[i], scene.obj_rot,
+                               scene.obj_transl, scene.sdf, centre, rim=rim)
+            if n:
+                check_cancel(cancel)
+                trunk = list(MOUTH_JOINTS)
+                sampled[:, trunk] = bent[:, trunk].to(sampled.dtype)
+                res.rotmats[i], _ = lock(scene.body, scene.betas, sampled, res.transl[i], scene.obj_rot,
+                                         scene.obj_transl, scene.sdf, lp, lean=lean,
+                                         surface_points=scene.geom.surface_points, cancel=cancel)
         plans.append(lp)
     return plans

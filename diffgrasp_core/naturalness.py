@@ -12,6 +12,7 @@ z-up. Definitions:
   to the object's centre over the frames a hand is near it (10 cm) or it moves.
 - lean_back_deg: 95th percentile, over the frames a hand holds it, of the trunk's backward lean
   (the chest's up axis against vertical, in the pelvis's forward plane; + = backward).
+- lean_side_deg: the same for the sideways lean, either side (in the pelvis's left-right plane).
 - joint_out_of_range_pct / joint_excess_max_deg: body joints beyond ``body.joint_range``'s
   anatomical table (wrists by their own flexion/deviation/twist), share of (frame, joint) pairs
   and the largest excess.
@@ -63,6 +64,17 @@ def trunk_lean(glob: np.ndarray) -> np.ndarray:
     pf[:, 2] = 0
     pf /= np.maximum(np.linalg.norm(pf, axis=-1, keepdims=True), 1e-9)
     return np.degrees(np.arctan2(-(up * pf).sum(-1), up[:, 2]))
+
+
+def trunk_side_lean(glob: np.ndarray) -> np.ndarray:
+    """(T,) degrees the chest leans to the body's left (+) or right (-): its up axis against
+    vertical, in the pelvis's left-right plane; glob as ``trunk_lean``."""
+    up = glob[:, J["spine3"], :, 1]
+    pf = glob[:, 0, :, 2].copy()
+    pf[:, 2] = 0
+    pf /= np.maximum(np.linalg.norm(pf, axis=-1, keepdims=True), 1e-9)
+    left = np.cross(np.array([0.0, 0.0, 1.0]), pf)
+    return np.degrees(np.arctan2((up * left).sum(-1), up[:, 2]))
 
 
 def mouth_points(joints: np.ndarray, glob: np.ndarray) -> np.ndarray:
@@ -136,6 +148,8 @@ def naturalness_metrics(m: MotionGeometry) -> dict[str, float]:
     lean = trunk_lean(glob)
     holding = contact.any(1) & need
     out["lean_back_deg"] = float(np.percentile(lean[holding], 95)) if holding.any() else float("nan")
+    side = np.abs(trunk_side_lean(glob))
+    out["lean_side_deg"] = float(np.percentile(side[holding], 95)) if holding.any() else float("nan")
 
     # joint range
     ex = body_excess(m.poses)  # (T, 21 + 2)
@@ -174,6 +188,6 @@ def naturalness_metrics(m: MotionGeometry) -> dict[str, float]:
     return out
 
 
-NATURAL_KEYS = ("reach_start_cm", "reach_peak_frac", "gaze_deg", "lean_back_deg", "joint_out_of_range_pct",
-                "joint_excess_max_deg", "pops", "pops_upper_body", "ang_acc_p99", "elbow_flex_deg", "mouth_cm", "steps",
+NATURAL_KEYS = ("reach_start_cm", "reach_peak_frac", "gaze_deg", "lean_back_deg", "lean_side_deg",
+                "joint_out_of_range_pct", "joint_excess_max_deg", "pops", "pops_upper_body", "ang_acc_p99", "elbow_flex_deg", "mouth_cm", "steps",
                 "foot_skate_planted_mm_s", "stride_m", "pelvis_travel_m")

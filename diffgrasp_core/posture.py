@@ -2,11 +2,16 @@
 
 ``upright``: where the chest leans back more than ``MAX_BACK_DEG`` (behind vertical, in the
 pelvis's forward plane), the three spine joints tilt it forward by the excess, shared equally,
-about the pelvis's left-right axis; run before the grasp lock's arm solve, so held hands still
+about the pelvis's left-right axis; where it leans to one side more than ``MAX_SIDE_DEG`` (in
+the pelvis's left-right plane), likewise back toward vertical about its forward axis; run before the grasp lock's arm solve, so held hands still
 reach their grasps (``grasp_lock.lock_result``).
 
+``to_mouth``: where the held object is brought to the lips (``mouth_weights``), the spine, neck
+and head bend so the lips meet its rim (``rim_points``), the head first; run on the locked
+motion, then the arms are solved again from the bent trunk (``grasp_lock.lock_result``).
+
 ``look_at`` / ``look_pass``: the neck and head turn so the face points at the object while a
-hand reaches for it or handles it.
+hand reaches for it or handles it (not while it is at the mouth).
 
 ``plant_feet`` / ``plant_pass``: a foot that stands (its ankle within ``PLANT_M`` of its lowest
 height and slower than ``PLANT_SPEED``) stays where it stands: over each such run the ankle is
@@ -32,6 +37,7 @@ from .body.joint_range import BODY_LIMITS_DEG
 
 J = fmt.JOINT_INDEX
 MAX_BACK_DEG = 4.0
+MAX_SIDE_DEG = 10.0  # a sideways lean the lock still adds where a held hand needs it (``grasp_lock.lean``)
 SPINE = (J["spine1"], J["spine2"], J["spine3"])
 NEAR_M = 0.12
 LEAD_S = 0.35
@@ -127,6 +133,8 @@ def look_pass(scene, res, cancel=None) -> None:
     for i in range(res.rotmats.shape[0]):
         check_cancel(cancel)
         weight = attention_weights(need, wrist_distance(scene, res, i), 15.0)
+        # where it is at the mouth the head has met it (``to_mouth``): no turn to its centre there
+        weight = weight * (1 - mouth_weights(scene.body, scene.betas, res.rotmats[i], res.transl[i], centre, 15.0))
         res.rotmats[i] = look_at(scene.body, scene.betas, res.rotmats[i], res.transl[i], centre, weight)
 
 
@@ -153,28 +161,166 @@ def reach_pass(scene, res, cancel=None) -> None:
         res.rotmats[i], _ = reach_in(res.rotmats[i], need, wrist_distance(scene, res, i), 15.0)
 
 
-def upright(rotmats: torch.Tensor, max_back_deg: float = MAX_BACK_DEG) -> tuple[torch.Tensor, int]:
+def upright(rotmats: torch.Tensor, max_back_deg: float = MAX_BACK_DEG, max_side_deg: float = MAX_SIDE_DEG
+            ) -> tuple[torch.Tensor, int]:
     """rotmats (T, 55, 3, 3) local (joint 0 in the world) -> (rotmats with no backward lean beyond
-    ``max_back_deg``, the number of frames changed)."""
-    from .naturalness import global_rotations, trunk_lean
+    ``max_back_deg`` and no sideways lean beyond ``max_side_deg``, the number of frames changed)."""
+    from .naturalness import global_rotations, trunk_lean, trunk_side_lean
 
     R = rotmats.double().numpy().copy()
-    excess = np.radians(np.maximum(trunk_lean(global_rotations(R[:, :22])) - max_back_deg, 0.0))
-    if not (excess > 0).any():
-        return rotmats, 0
     pf = R[:, 0, :, 2].copy()
     pf[:, 2] = 0
     pf /= np.maximum(np.linalg.norm(pf, axis=-1, keepdims=True), 1e-9)
-    lateral = np.cross(np.array([0.0, 0.0, 1.0]), pf)  # about this axis a positive turn tilts the chest forward
-    step = _rodrigues(lateral, excess / len(SPINE))  # world frame
-    for j in SPINE:  # each joint's parent as already tilted by the joints below it
+    lateral = np.cross(np.array([0.0, 0.0, 1.0]), pf)  # the pelvis's left; a positive turn about it tilts forward
+    back = np.radians(np.maximum(trunk_lean(global_rotations(R[:, :22])) - max_back_deg, 0.0))
+    _tilt_spine(R, lateral, back)
+    side = trunk_side_lean(global_rotations(R[:, :22]))  # + = to the left; a positive turn about pf tilts right
+    side = np.radians(np.sign(side) * np.maximum(np.abs(side) - max_side_deg, 0.0))
+    _tilt_spine(R, pf, side)
+    changed = (back > 0) | (side != 0)
+    if not changed.any():
+        return rotmats, 0
+    out = rotmats.clone()
+    sel = torch.as_tensor(changed)
+    for j in SPINE:  # only the frames that lean change
+        out[sel, j] = torch.as_tensor(R[changed, j], dtype=rotmats.dtype)
+    return out, int(changed.sum())
+
+
+def _tilt_spine(R: np.ndarray, axis: np.ndarray, angle: np.ndarray) -> None:
+    """Turn the chest by ``angle`` (T,) about the world ``axis`` (T, 3), shared equally by the
+    three spine joints (each about its parent as already tilted by the joints below); in place."""
+    from .naturalness import global_rotations
+
+    if not (angle != 0).any():
+        return
+    step = _rodrigues(axis, angle / len(SPINE))  # world frame
+    for j in SPINE:
         Gp = global_rotations(R[:, :j + 1])[:, fmt.PARENTS[j]]
         R[:, j] = np.einsum("tji,tjk,tkl,tlm->tim", Gp, step, Gp, R[:, j])
+
+
+MOUTH_NEAR_M = 0.45  # m: the object's centre this near the lips and at their height: brought to the mouth
+MOUTH_RAMP_M = 0.10  # m: ... fully within this much nearer
+MOUTH_BAND_M = 0.15  # m: "at their height": the centre at most this far above or below the lips
+LIP_GAP_M = 0.012  # m: the lips stop this far from the object's surface (on the rim, not in it)
+MOUTH_MAX_RAD = {"spine": 0.15, "neck": 0.35, "head": 0.30}  # per axis, per joint
+MOUTH_JOINTS = SPINE + (J["neck"], J["head"])
+RIM_BAND_M = 0.015  # m: a rim is the object's surface this near its top
+MOUTH_SPINE_COST = 4.0  # a spine joint's bend costs this many times the neck's or the head's: the head goes first
+
+
+def mouth_weights(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, centre: np.ndarray,
+                  fps: float) -> np.ndarray:
+    """(T,) 0..1: how fully the object is brought to the mouth (its centre within MOUTH_NEAR_M of
+    the lips and within MOUTH_BAND_M of their height), eased in and out over 0.3 s."""
+    from scipy.ndimage import gaussian_filter1d
+
+    with torch.no_grad():
+        mouth, _ = _mouth_and_chest(body, betas, rotmats.to(body.v_template.dtype), transl.to(body.v_template.dtype))
+    d = np.linalg.norm(np.asarray(centre) - mouth, axis=-1)
+    level = np.clip((MOUTH_BAND_M - np.abs(np.asarray(centre)[:, 2] - mouth[:, 2])) / (0.5 * MOUTH_BAND_M), 0, 1)
+    w = np.clip((MOUTH_NEAR_M - d) / MOUTH_RAMP_M, 0, 1) * level
+    if not (w > 0).any():
+        return w
+    return np.clip(gaussian_filter1d(w, 0.1 * fps, mode="nearest") * 1.5, 0, 1) * (gaussian_filter1d(w, 0.1 * fps) > 0.02)
+
+
+def _mouth_and_chest(body, betas, rotmats, transl):
+    """(mouth (T, 3), chest (T, 3)) world points (numpy) of a posed body (the lips as
+    ``naturalness.mouth_points``; the chest the spine3 joint). Differentiable when called with
+    gradients on: ``_mouth_torch``."""
+    m, c = _mouth_torch(body, betas, rotmats, transl)
+    return m.double().numpy(), c.double().numpy()
+
+
+def _mouth_torch(body, betas, rotmats, transl):
+    from .naturalness import MOUTH_OFFSET
+
+    b = torch.as_tensor(betas).reshape(1, -1).to(rotmats.dtype)
+    rest = body.rest_joints(b.to(body.v_template.dtype))[0].to(rotmats.dtype)
+    n = fmt.NUM_BODY_JOINTS + 1
+    joints, A = body.forward_kinematics(rotmats[:, :n], rest[None, :n].expand(len(rotmats), -1, -1))
+    eyes = rest[[J["left_eye_smplhf"], J["right_eye_smplhf"]]].mean(0)
+    off = eyes - rest[J["head"]] + torch.as_tensor(MOUTH_OFFSET, dtype=rotmats.dtype)
+    tr = torch.as_tensor(transl).to(rotmats.dtype)[:, None]
+    mouth = joints[:, J["head"]] + tr[:, 0] + A[:, J["head"], :3, :3] @ off
+    return mouth, joints[:, J["spine3"]] + tr[:, 0]
+
+
+def rim_points(surface_points: np.ndarray, obj_rot0: np.ndarray) -> np.ndarray:
+    """(N, 3) object-frame surface points -> those within ``RIM_BAND_M`` of the object's top as it
+    stands at the first frame (``obj_rot0`` (3, 3), object to world): a cup's rim, where the
+    lips meet it."""
+    h = np.asarray(surface_points) @ np.asarray(obj_rot0)[2]
+    return np.asarray(surface_points)[h >= h.max() - RIM_BAND_M]
+
+
+def to_mouth(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
+             obj_transl: torch.Tensor, sdf, centre: np.ndarray, fps: float = 15.0, iters: int = 30,
+             rim: np.ndarray | None = None) -> tuple[torch.Tensor, int]:
+    """Where the object is brought to the mouth (``mouth_weights``), the body meets it: the three
+    spine joints, the neck and the head bend (each at most ``MOUTH_MAX_RAD`` per axis, within
+    its anatomical range) as little and as smoothly as brings the lips to ``LIP_GAP_M`` from the
+    object's rim (``rim``, object-frame points, e.g. ``rim_points``; without it its nearest
+    surface, by the SDF), never into it, the neck and head first (a spine joint's bend costs
+    ``MOUTH_SPINE_COST`` times more). Run before the grasp lock's arm solve, so the held hands still
+    reach their grasps. Returns (rotmats, frames changed); nothing changes elsewhere."""
+    w = mouth_weights(body, betas, rotmats, transl, centre, fps)
+    if not (w > 0).any():
+        return rotmats, 0
+    with torch.inference_mode(False), torch.enable_grad():
+        dt = torch.float64
+        sel = np.flatnonzero(w > 0)
+        sl = slice(int(sel[0]), int(sel[-1]) + 1)
+        sub = rotmats[sl].to(dt).clone()
+        W = torch.as_tensor(w[sl], dtype=dt)
+        tr = transl[sl].to(dt)
+        Ro, to = obj_rot[sl].to(dt), obj_transl[sl].to(dt)
+        sd = sdf.to(dt)
+        lim = torch.as_tensor([MOUTH_MAX_RAD["spine"]] * 3 + [MOUTH_MAX_RAD["neck"], MOUTH_MAX_RAD["head"]],
+                              dtype=dt)[None, :, None]
+        base = sub[:, list(MOUTH_JOINTS)]
+        reg = torch.as_tensor([MOUTH_SPINE_COST] * 3 + [1.0, 1.0], dtype=dt)[None, :, None]  # the head first
+        theta = torch.zeros(len(sub), len(MOUTH_JOINTS), 3, dtype=dt, requires_grad=True)
+        from .rotations import axis_angle_to_matrix
+
+        def bent(th):
+            r = sub.clone()
+            r[:, list(MOUTH_JOINTS)] = base @ axis_angle_to_matrix(lim * torch.tanh(th / lim) * W[:, None, None])
+            return r
+
+        rim_t = None if rim is None or not len(rim) else torch.as_tensor(np.asarray(rim), dtype=dt)
+
+        def gap(r):  # (the lips' distance to where they meet it, their SDF)
+            mouth, _ = _mouth_torch(body, betas, r, tr)
+            local = torch.einsum("tji,tj->ti", Ro, mouth - to)
+            d = sd.query(local)
+            if rim_t is None:
+                return d, d
+            return (local[:, None] - rim_t[None]).norm(dim=-1).min(1).values, d
+
+        opt = torch.optim.LBFGS([theta], lr=1.0, max_iter=iters, line_search_fn="strong_wolfe")
+
+        def closure():
+            opt.zero_grad()
+            g, d = gap(bent(theta))
+            g = (g - LIP_GAP_M).clamp_min(0)
+            into = (0.5 * LIP_GAP_M - d).clamp_min(0)  # not through it
+            loss = (W * (g / 0.01).pow(2)).sum() + 10 * (W * (into / 0.01).pow(2)).sum() \
+                + 0.05 * (reg * (theta / 0.1).pow(2)).sum() + 20.0 * ((theta[1:] - theta[:-1]) / 0.1).pow(2).sum()
+            loss.backward()
+            return loss
+
+        opt.step(closure)
+        with torch.no_grad():
+            r = bent(theta.detach())
+    R = r.numpy()
+    for j in MOUTH_JOINTS:
+        R[:, j] = _clamp_local(R[:, j], fmt.JOINT_NAMES[j])
     out = rotmats.clone()
-    sel = torch.as_tensor(excess > 0)
-    for j in SPINE:  # only the frames that lean back change
-        out[sel, j] = torch.as_tensor(R[excess > 0, j], dtype=rotmats.dtype)
-    return out, int((excess > 0).sum())
+    out[sl] = torch.as_tensor(R, dtype=rotmats.dtype)
+    return out, len(sel)
 
 
 ARM_JOINTS = tuple(J[f"{s}_{k}"] for s in ("left", "right") for k in ("collar", "shoulder", "elbow", "wrist"))

@@ -170,6 +170,28 @@ def test_upright_removes_only_a_backward_lean():
     assert torch.equal(out[:, J["left_shoulder"]:], rm[:, J["left_shoulder"]:])  # only the spine joints change
 
 
+def test_upright_brings_a_sideways_lean_back_to_the_cap_either_side():
+    from diffgrasp_core.naturalness import global_rotations, trunk_lean, trunk_side_lean
+    from diffgrasp_core.posture import MAX_SIDE_DEG, upright
+    from diffgrasp_core.rotations import axis_angle_to_matrix
+
+    p = _standing(6)
+    p[:2, J["spine1"], 2] = np.radians(30)  # bent to one side
+    p[2:4, J["spine2"], 2] = -np.radians(25)  # to the other
+    p[4:, J["spine1"], 2] = np.radians(6)  # a little: left alone
+    rm = axis_angle_to_matrix(torch.as_tensor(p))
+    side0 = trunk_side_lean(global_rotations(rm.numpy()))
+    assert (np.abs(side0[:4]) > 20).all() and np.sign(side0[0]) != np.sign(side0[2])
+    out, n = upright(rm)
+    G = global_rotations(out.numpy())
+    side = trunk_side_lean(G)
+    assert n == 4 and np.allclose(np.abs(side[:4]), MAX_SIDE_DEG, atol=0.05)
+    assert (np.sign(side[:4]) == np.sign(side0[:4])).all()  # toward vertical, not past it
+    assert np.abs(trunk_lean(G)[:4]).max() < 1.0  # no forward or backward tilt added
+    assert torch.equal(out[4:], rm[4:])
+    assert torch.equal(out[:, J["left_shoulder"]:], rm[:, J["left_shoulder"]:])
+
+
 def test_look_at_turns_the_head_and_nothing_else(body):
     from diffgrasp_core.posture import FREE_DEG, attention_weights, look_at
     from diffgrasp_core.rotations import axis_angle_to_matrix
@@ -259,3 +281,72 @@ def test_plant_feet_holds_a_standing_foot_and_lets_a_step_go(body):
     assert torch.equal(out[:, others], rm[:, others])
     knees = [list(BODY_LIMITS_DEG).index(k) for k in ("left_knee", "right_knee")]
     assert body_excess(matrix_to_axis_angle(out).numpy())[:, knees].max() < 1.0
+
+
+def _cup_near_mouth(body, offset, frames=30):
+    """A standing body (facing -y) and an 8 cm cup whose centre sits ``offset`` (3,) from the
+    lips in frames 10..19 and 60 cm in front of the chest elsewhere: (rotmats, transl, R, t,
+    centre, sdf)."""
+    import trimesh
+
+    from diffgrasp_core.geometry import cached_sdf, object_from_arrays
+    from diffgrasp_core.posture import _mouth_and_chest
+    from diffgrasp_core.rotations import axis_angle_to_matrix
+
+    rm = axis_angle_to_matrix(torch.as_tensor(_standing(frames), dtype=torch.float32))
+    transl = torch.zeros(frames, 3)
+    mouth, chest = _mouth_and_chest(body, torch.zeros(10), rm, transl)
+    t = chest + [0.0, -0.6, -0.2]
+    t[10:20] = mouth[10:20] + np.asarray(offset)
+    # eased into and out of the near place over 5 frames each side
+    for k, f in enumerate(range(5, 10)):
+        t[f] = t[4] + (k + 1) / 6 * (t[10] - t[4])
+    for k, f in enumerate(range(20, 25)):
+        t[f] = t[19] + (k + 1) / 6 * (t[25] - t[19])
+    cup = trimesh.creation.cylinder(radius=0.04, height=0.1, sections=32)
+    sdf = cached_sdf(object_from_arrays(cup.vertices, cup.faces, "cup"))
+    R = torch.eye(3).expand(frames, 3, 3)
+    return rm, transl, R, torch.as_tensor(t, dtype=torch.float32), t, sdf
+
+
+def test_to_mouth_brings_the_lips_to_the_rim_and_only_there(body):
+    from diffgrasp_core.body.joint_range import BODY_LIMITS_DEG, joint_excess
+    from diffgrasp_core.posture import LIP_GAP_M, MOUTH_JOINTS, _mouth_and_chest, mouth_weights, to_mouth
+
+    rm, transl, R, t, centre, sdf = _cup_near_mouth(body, [0.0, -0.18, -0.04])  # 18 cm ahead, a little low
+    before = sdf.query(torch.as_tensor(_mouth_and_chest(body, torch.zeros(10), rm, transl)[0] - centre,
+                                       dtype=torch.float32)).numpy()
+    assert before[12] > 0.1
+    out, n = to_mouth(body, torch.zeros(10), rm, transl, R, t, sdf, centre)
+    assert n > 0
+    mouth, _ = _mouth_and_chest(body, torch.zeros(10), out, transl)
+    gap = sdf.query(torch.as_tensor(mouth - centre, dtype=torch.float32)).numpy()
+    assert gap[10:20].min() < LIP_GAP_M + 0.02  # the lips at the rim
+    assert gap[10:20].min() > 0.0  # not through it
+    w = mouth_weights(body, torch.zeros(10), rm, transl, centre, 15.0)
+    far = w == 0
+    assert far[:3].all() and far[-3:].all()
+    assert torch.equal(out[torch.as_tensor(far)], rm[torch.as_tensor(far)])  # elsewhere nothing moves
+    changed = (out - rm).abs().sum((-1, -2)).amax(0) > 1e-6
+    assert set(np.flatnonzero(changed.numpy())) <= set(MOUTH_JOINTS)
+    for j in MOUTH_JOINTS:
+        assert joint_excess(fmt.JOINT_NAMES[j], out[:, j].double().numpy()).max() < 0.5
+    assert np.abs(np.diff(out[:, J["spine2"]].double().numpy(), axis=0)).max() < 0.1  # smooth, no snap
+    # toward its rim (the top 1.5 cm of the cup as it stands): the lips at the rim, not its side
+    import trimesh
+
+    from diffgrasp_core.posture import rim_points
+
+    pts = trimesh.creation.cylinder(radius=0.04, height=0.1, sections=32).sample(2000, seed=0)
+    rim = rim_points(np.asarray(pts), np.eye(3))
+    assert len(rim) and rim[:, 2].min() > 0.05 - 0.016
+    out3, n3 = to_mouth(body, torch.zeros(10), rm, transl, R, t, sdf, centre, rim=rim)
+    mouth3, _ = _mouth_and_chest(body, torch.zeros(10), out3, transl)
+    local = mouth3[10:20] - centre[10:20]
+    to_rim = np.linalg.norm(local[:, None] - rim[None], axis=-1).min(1)
+    assert to_rim.min() < LIP_GAP_M + 0.02
+    assert sdf.query(torch.as_tensor(local, dtype=torch.float32)).numpy().min() > 0.0
+    # an object 60 cm away all along is not at the mouth: nothing changes
+    rm2, transl2, R2, t2, centre2, sdf2 = _cup_near_mouth(body, [0.0, -0.6, 0.0])
+    out2, n2 = to_mouth(body, torch.zeros(10), rm2, transl2, R2, t2, sdf2, centre2)
+    assert n2 == 0 and torch.equal(out2, rm2)
