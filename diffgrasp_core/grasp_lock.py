@@ -1016,7 +1016,8 @@ def lock_result(scene, res, cancel=None, settle_gap: float | None = 0.001, suppo
                                  cancel=cancel)
         if upright:  # where the locked hands bring the object to the mouth, the head meets it, and the arms
             # are solved again onto the grasps from the trunk that bent (the lock's lean kept)
-            from .posture import MOUTH_JOINTS, rim_points, to_mouth
+            from .naturalness import rim_points
+            from .posture import MOUTH_JOINTS, to_mouth
 
             centre = (scene.obj_transl.double() + scene.obj_rot.double() @ torch.as_tensor(
                 np.asarray(scene.geom.centroid, np.float64))).numpy()

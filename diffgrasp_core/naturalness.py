@@ -20,8 +20,10 @@ z-up. Definitions:
   snapping to a new angle within a frame or two); ang_acc_p99 its 99th percentile (rad/s^2).
 - elbow_flex_deg: median elbow flexion (0 = straight) of the hands in contact while the object
   is within 45 cm of the chest.
-- mouth_cm: when the object comes within 30 cm of the mouth, the closest the mouth gets to its
-  surface (NaN otherwise); the mouth is a point on the lips from the eyes and the head's pose.
+- mouth_cm: over the frames the object is brought to the mouth (its centre within
+  ``MOUTH_NEAR_M`` of the lips and ``MOUTH_BAND_M`` of their height), the median distance from
+  the lips to its rim (``rim_points``: its top as it stands at the first frame); NaN when it
+  never is. The lips are a point from the eyes and the head's pose.
 - pops_upper_body: the same, over the trunk, neck, head and arms only (a stepping knee bends
   faster than the standing data's threshold; walking legs are judged by the walking metrics);
 - steps, stride_m, foot_skate_planted_mm_s, pelvis_travel_m: ``metrics.walking_metrics``.
@@ -37,6 +39,9 @@ J = fmt.JOINT_INDEX
 REST_FIRST_S = 0.3
 NEAR_M = 0.10
 POP_RAD_S2 = 50.0  # rad/s^2: 2.5x the largest in 100 ground-truth clips (19.6; docs/EVALUATION.md)
+MOUTH_NEAR_M = 0.45  # m: the object's centre this near the lips and at their height: brought to the mouth
+MOUTH_BAND_M = 0.15  # m: "at their height": the centre at most this far above or below the lips
+RIM_BAND_M = 0.015  # m: a rim is the object's surface this near its top
 MOUTH_OFFSET = np.array([0.0, -0.065, 0.03])  # lips from the eyes' midpoint, head frame (y up, z forward)
 
 
@@ -75,6 +80,14 @@ def trunk_side_lean(glob: np.ndarray) -> np.ndarray:
     pf /= np.maximum(np.linalg.norm(pf, axis=-1, keepdims=True), 1e-9)
     left = np.cross(np.array([0.0, 0.0, 1.0]), pf)
     return np.degrees(np.arctan2((up * left).sum(-1), up[:, 2]))
+
+
+def rim_points(surface_points: np.ndarray, obj_rot0: np.ndarray) -> np.ndarray:
+    """(N, 3) object-frame surface points -> those within ``RIM_BAND_M`` of the object's top as it
+    stands at the first frame (``obj_rot0`` (3, 3), object to world): a cup's rim, where the
+    lips meet it."""
+    h = np.asarray(surface_points) @ np.asarray(obj_rot0)[2]
+    return np.asarray(surface_points)[h >= h.max() - RIM_BAND_M]
 
 
 def mouth_points(joints: np.ndarray, glob: np.ndarray) -> np.ndarray:
@@ -177,11 +190,13 @@ def naturalness_metrics(m: MotionGeometry) -> dict[str, float]:
 
     # mouth
     mouth = mouth_points(jts, glob)
-    close = np.linalg.norm(centre - mouth, axis=-1) < 0.30
+    at = (np.linalg.norm(centre - mouth, axis=-1) < MOUTH_NEAR_M) & (np.abs(centre[:, 2] - mouth[:, 2]) < MOUTH_BAND_M)
     out["mouth_cm"] = float("nan")
-    if close.any():
-        local = np.einsum("tji,tj->ti", m.obj_rot[close], mouth[close] - m.obj_transl[close])
-        out["mouth_cm"] = float(max(m.sdf(local).min(), 0.0) * 100)
+    if at.any():
+        rim = rim_points(m.obj.surface_points, m.obj_rot[0])
+        local = np.einsum("tji,tj->ti", m.obj_rot[at], mouth[at] - m.obj_transl[at])
+        d = np.linalg.norm(local[:, None] - rim[None], axis=-1).min(1)
+        out["mouth_cm"] = float(np.median(d) * 100)
 
     # steps and planted feet
     out.update(walking_metrics(jts, fps, feet=((J["left_ankle"], J["left_foot"]), (J["right_ankle"], J["right_foot"]))))

@@ -7,7 +7,7 @@ the pelvis's left-right plane), likewise back toward vertical about its forward 
 reach their grasps (``grasp_lock.lock_result``).
 
 ``to_mouth``: where the held object is brought to the lips (``mouth_weights``), the spine, neck
-and head bend so the lips meet its rim (``rim_points``), the head first; run on the locked
+and head bend so the lips meet its rim (``naturalness.rim_points``), the head first; run on the locked
 motion, then the arms are solved again from the bent trunk (``grasp_lock.lock_result``).
 
 ``look_at`` / ``look_pass``: the neck and head turn so the face points at the object while a
@@ -200,21 +200,20 @@ def _tilt_spine(R: np.ndarray, axis: np.ndarray, angle: np.ndarray) -> None:
         R[:, j] = np.einsum("tji,tjk,tkl,tlm->tim", Gp, step, Gp, R[:, j])
 
 
-MOUTH_NEAR_M = 0.45  # m: the object's centre this near the lips and at their height: brought to the mouth
-MOUTH_RAMP_M = 0.10  # m: ... fully within this much nearer
-MOUTH_BAND_M = 0.15  # m: "at their height": the centre at most this far above or below the lips
+MOUTH_RAMP_M = 0.10  # m: the object fully at the mouth this much nearer than ``naturalness.MOUTH_NEAR_M``
 LIP_GAP_M = 0.012  # m: the lips stop this far from the object's surface (on the rim, not in it)
 MOUTH_MAX_RAD = {"spine": 0.15, "neck": 0.35, "head": 0.30}  # per axis, per joint
 MOUTH_JOINTS = SPINE + (J["neck"], J["head"])
-RIM_BAND_M = 0.015  # m: a rim is the object's surface this near its top
 MOUTH_SPINE_COST = 4.0  # a spine joint's bend costs this many times the neck's or the head's: the head goes first
 
 
 def mouth_weights(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, centre: np.ndarray,
                   fps: float) -> np.ndarray:
     """(T,) 0..1: how fully the object is brought to the mouth (its centre within MOUTH_NEAR_M of
-    the lips and within MOUTH_BAND_M of their height), eased in and out over 0.3 s."""
+    the lips and within MOUTH_BAND_M of their height, ``naturalness``), eased in and out over 0.3 s."""
     from scipy.ndimage import gaussian_filter1d
+
+    from .naturalness import MOUTH_BAND_M, MOUTH_NEAR_M
 
     with torch.no_grad():
         mouth, _ = _mouth_and_chest(body, betas, rotmats.to(body.v_template.dtype), transl.to(body.v_template.dtype))
@@ -248,21 +247,13 @@ def _mouth_torch(body, betas, rotmats, transl):
     return mouth, joints[:, J["spine3"]] + tr[:, 0]
 
 
-def rim_points(surface_points: np.ndarray, obj_rot0: np.ndarray) -> np.ndarray:
-    """(N, 3) object-frame surface points -> those within ``RIM_BAND_M`` of the object's top as it
-    stands at the first frame (``obj_rot0`` (3, 3), object to world): a cup's rim, where the
-    lips meet it."""
-    h = np.asarray(surface_points) @ np.asarray(obj_rot0)[2]
-    return np.asarray(surface_points)[h >= h.max() - RIM_BAND_M]
-
-
 def to_mouth(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
              obj_transl: torch.Tensor, sdf, centre: np.ndarray, fps: float = 15.0, iters: int = 30,
              rim: np.ndarray | None = None) -> tuple[torch.Tensor, int]:
     """Where the object is brought to the mouth (``mouth_weights``), the body meets it: the three
     spine joints, the neck and the head bend (each at most ``MOUTH_MAX_RAD`` per axis, within
     its anatomical range) as little and as smoothly as brings the lips to ``LIP_GAP_M`` from the
-    object's rim (``rim``, object-frame points, e.g. ``rim_points``; without it its nearest
+    object's rim (``rim``, object-frame points, e.g. ``naturalness.rim_points``; without it its nearest
     surface, by the SDF), never into it, the neck and head first (a spine joint's bend costs
     ``MOUTH_SPINE_COST`` times more). Run before the grasp lock's arm solve, so the held hands still
     reach their grasps. Returns (rotmats, frames changed); nothing changes elsewhere."""

@@ -130,10 +130,16 @@ def test_elbow_mouth_and_steps(body, cube):
     head = m.joints[:, J["head"]]
     # the lips sit in front of and below the head joint
     assert np.all((lips - head)[:, 1] < -0.07) and np.all((lips - head)[:, 2] < 0)
-    # an object held 2 cm from the lips: the mouth metric reads ~2 cm
-    at_mouth = lips + np.array([0.0, -0.05, 0.0])
+    # an object held with its top edge at the lips: the mouth metric (lips to rim) reads ~1-3 cm
+    half = float(cube.vertices[:, 2].max())
+    at_mouth = lips + np.array([0.0, -half - 0.01, -half + 0.005])
     out = naturalness_metrics(_geometry(body, poses, cube, at_mouth))
-    assert 1.0 < out["mouth_cm"] < 3.0
+    assert 0.5 < out["mouth_cm"] < 3.0
+    # the same object held at lip height 30 cm to the side of the face: it reads ~30 cm, not its closest pass
+    beside = lips + np.array([0.30, -0.05, 0.0])
+    beside[:5] = lips[:5] + np.array([0.0, -half - 0.01, -half + 0.005])  # (passing the lips for a moment)
+    far = naturalness_metrics(_geometry(body, poses, cube, beside))["mouth_cm"]
+    assert far > 25
     assert np.isnan(naturalness_metrics(m)["mouth_cm"])  # never near the head
     # feet: one lift of the left foot -> one step; planted feet do not skate
     lift = poses.copy()
@@ -335,7 +341,7 @@ def test_to_mouth_brings_the_lips_to_the_rim_and_only_there(body):
     # toward its rim (the top 1.5 cm of the cup as it stands): the lips at the rim, not its side
     import trimesh
 
-    from diffgrasp_core.posture import rim_points
+    from diffgrasp_core.naturalness import rim_points
 
     pts = trimesh.creation.cylinder(radius=0.04, height=0.1, sections=32).sample(2000, seed=0)
     rim = rim_points(np.asarray(pts), np.eye(3))
