@@ -963,7 +963,8 @@ def lock_part(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, trans
     """``apply`` the plan (``lean``: the torso may lean to reach), then ``unsink`` the frames it does
     not hold - again while a hand still sinks deeper than its tolerance (each pass is one
     first-order step out along the SDF's normal; at most ``unsink_passes``); with the object's
-    ``surface_points``, lift hands out of the surface it rests on (``resting_surface``;
+    ``surface_points``, lift hands out of the surface it rests on (``resting_surface.lift_clear``,
+    at most ``unsink_passes``;
     ``planes``: its ``resting_planes`` for these frames, when judged over a longer motion); last
     swing the elbows where that brings a wrist within its range (``swivel_arms``), then turn the
     forearms where that does (``pronate_forearms``)."""
@@ -977,10 +978,10 @@ def lock_part(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, trans
         moved = [max(a, b) for a, b in zip(moved, rep2["unsunk_frames"])]
     lifted = [0, 0]
     if surface_points is not None:
-        from .resting_surface import lift_above
+        from .resting_surface import lift_clear
 
-        rm, rep3 = lift_above(body, betas, rm, transl, obj_rot, obj_transl, sdf, np.asarray(surface_points), w,
-                              planes=planes)
+        rm, rep3 = lift_clear(body, betas, rm, transl, obj_rot, obj_transl, sdf, np.asarray(surface_points), w,
+                              planes=planes, passes=unsink_passes)
         lifted = rep3["lifted_frames"]
     rm, rep4 = swivel_arms(body, betas, rm, transl)
     rm, rep5 = pronate_forearms(body, betas, rm)

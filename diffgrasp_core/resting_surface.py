@@ -79,3 +79,19 @@ def lift_above(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.T
             shifts[h] = up * np.maximum(uniform_filter1d(lift, 5, mode="constant"), lift)[:, None]
     rm, moved = shift_hands(body, betas, rotmats, transl, obj_rot, obj_transl, out, shifts, held)
     return rm, {"lifted_frames": moved}
+
+
+def lift_clear(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
+               obj_transl: torch.Tensor, sdf, points: np.ndarray, held: np.ndarray | None = None,
+               planes: tuple | None = None, passes: int = 3) -> tuple[torch.Tensor, dict]:
+    """``lift_above`` again while it lifts (at most ``passes``): a hand lifted nearer the object
+    brings more of itself within the surface's known extent, and a fingertip that was outside it
+    may still be below. Returns rotmats and the most frames lifted in one pass per hand."""
+    lifted = [0, 0]
+    for _ in range(passes):
+        rotmats, rep = lift_above(body, betas, rotmats, transl, obj_rot, obj_transl, sdf, points, held, planes)
+        if not any(rep["lifted_frames"]):
+            break
+        lifted = [max(a, b) for a, b in zip(lifted, rep["lifted_frames"])]
+    return rotmats, {"lifted_frames": lifted}
+

@@ -330,6 +330,36 @@ def test_a_hand_through_the_table_a_resting_object_stands_on_is_lifted_out(scene
     assert rep["lifted_frames"] == [0, 0] and torch.equal(out, rm)
 
 
+def test_a_hand_lifted_nearer_the_object_is_lifted_again_until_clear(scene):
+    """A table 6 cm above the hand's lowest vertex, the box 9 cm beside the hand: one lift brings
+    fingertips that were beyond the table's known extent into it, still below its top (one pass
+    leaves them ~1 cm under); ``lift_clear`` lifts again until the whole hand is above."""
+    import trimesh
+
+    from diffgrasp_core.geometry import object_from_arrays
+    from diffgrasp_core.resting_surface import ALLOW, lift_clear
+
+    body, rm, tr = scene[0], scene[1], scene[2]
+    T = rm.shape[0]
+    hand = body.vertex_set("right_hand")
+    with torch.no_grad():
+        v = body(rm, torch.zeros(1, 10), tr, vertices=hand).vertices
+    low = float(v[0, :, 2].min())
+    box = trimesh.creation.box((0.06, 0.06, 0.06))
+    box.apply_translation([0, 0, 0.03])
+    g = object_from_arrays(box.vertices, box.faces, "box")
+    sdf = g.sdf_grid(48)
+    P = v[0].double().mean(0).numpy()
+    R = torch.eye(3, dtype=torch.float64).repeat(T, 1, 1)
+    t = torch.zeros(T, 3, dtype=torch.float64)
+    t[:] = torch.as_tensor([P[0] + 0.09, P[1], low + 0.06])
+    out, rep = lift_clear(body, torch.zeros(10), rm, tr, R.float(), t.float(), sdf, g.surface_points)
+    assert rep["lifted_frames"][1] == T
+    with torch.no_grad():
+        v2 = body(out, torch.zeros(1, 10), tr, vertices=hand).vertices
+    assert float(v2[:, :, 2].min()) > low + 0.06 - ALLOW - 5e-4
+
+
 def test_a_closer_may_keep_the_hand_and_narrow_the_held_frames(scene):
     """The plan's ``close`` callback: "keep" leaves the plan as without it; ("span", f, g) holds the
     same anchor only in frames f..g (the ramps around them); None keeps the plain anchor."""
