@@ -150,6 +150,18 @@ def wrist_distance(scene, res, i: int) -> np.ndarray:
     return scene.sdf.query(torch.as_tensor(local.reshape(-1, 3), dtype=torch.float32)).numpy().reshape(-1, 2).min(1)
 
 
+def start_distance(scene, res, i: int) -> float:
+    """The nearest hand vertex's distance from the object's surface at the first frame (grid SDF,
+    m) of candidate i: what the eye sees, and ``naturalness`` reads as reach_start_cm."""
+    ids = torch.cat([scene.body.vertex_set("left_hand"), scene.body.vertex_set("right_hand")])
+    dt = scene.body.v_template.dtype
+    with torch.no_grad():
+        v = scene.body(res.rotmats[i, :1].to(dt), scene.betas.reshape(1, -1).to(dt), res.transl[i, :1].to(dt),
+                       vertices=ids).vertices[0]
+    local = (v.double() - scene.obj_transl[0].double()) @ scene.obj_rot[0].double()
+    return float(scene.sdf.query(local.float()).min())
+
+
 def reach_pass(scene, res, cancel=None) -> None:
     """``reach_in`` for every candidate (``sampling.SampleResult``, 15 Hz, in place)."""
     from .guidance import check_cancel
@@ -158,7 +170,7 @@ def reach_pass(scene, res, cancel=None) -> None:
     need = need_hand_frames(scene.obj_rot.double().numpy(), scene.obj_transl.double().numpy())
     for i in range(res.rotmats.shape[0]):
         check_cancel(cancel)
-        res.rotmats[i], _ = reach_in(res.rotmats[i], need, wrist_distance(scene, res, i), 15.0)
+        res.rotmats[i], _ = reach_in(res.rotmats[i], need, start_distance(scene, res, i), 15.0)
 
 
 def upright(rotmats: torch.Tensor, max_back_deg: float = MAX_BACK_DEG, max_side_deg: float = MAX_SIDE_DEG
@@ -316,14 +328,14 @@ def to_mouth(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Ten
 
 ARM_JOINTS = tuple(J[f"{s}_{k}"] for s in ("left", "right") for k in ("collar", "shoulder", "elbow", "wrist"))
 REACH_S = 0.8  # a reach from the stance takes this long
-START_NEAR_M = 0.16  # a wrist this near the object at the first frame (fingertips ~8 cm nearer) did not reach for it
-MIN_REACH_S = 0.5  # a shorter rest before the object moves leaves no time to reach
+START_NEAR_M = 0.10  # a hand this near the object at the first frame did not reach for it (``naturalness``' bar)
+MIN_REACH_S = 0.4  # a shorter rest before the object moves (less the 0.2 s it arrives early) leaves no time to reach
 
 
-def reach_in(rotmats: torch.Tensor, need: np.ndarray, hand_dist: np.ndarray, fps: float) -> tuple[torch.Tensor, int]:
+def reach_in(rotmats: torch.Tensor, need: np.ndarray, start_dist: float, fps: float) -> tuple[torch.Tensor, int]:
     """A person starts from a stance and reaches. rotmats (T, 55, 3, 3); need (T,) frames that
-    need a hand; hand_dist (T,) the nearest hand's distance from the object (m). When a hand is
-    (its wrist) already within ``START_NEAR_M`` of the object at the first frame and the object rests for at
+    need a hand; start_dist the nearest hand vertex's distance from the object at the first frame
+    (m, ``start_distance``). When a hand is already within ``START_NEAR_M`` of it and the object rests for at
     least ``MIN_REACH_S`` + 0.2 s first, the arms start in the relaxed stance
     (``data.ik.stance_pose``) and turn (a minimum-jerk blend of each joint's rotation, over up to
     ``REACH_S``) into the sampled arms, which they meet 0.2 s before the object moves. Returns
@@ -332,7 +344,7 @@ def reach_in(rotmats: torch.Tensor, need: np.ndarray, hand_dist: np.ndarray, fps
     from .rotations import axis_angle_to_matrix
 
     T = len(need)
-    if not need.any() or hand_dist[0] >= START_NEAR_M:
+    if not need.any() or start_dist >= START_NEAR_M:
         return rotmats, 0
     end = int(np.argmax(need)) - int(round(0.2 * fps))  # the hand arrives 0.2 s before the object moves
     if end < int(round(MIN_REACH_S * fps)):

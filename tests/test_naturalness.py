@@ -238,7 +238,7 @@ def test_reach_in_starts_from_the_stance():
     rm = axis_angle_to_matrix(torch.as_tensor(p))
     need = np.zeros(T, bool)
     need[20:] = True  # rests 20 frames (1.3 s), then moves
-    out, n = reach_in(rm, need, np.full(T, 0.05), 15.0)
+    out, n = reach_in(rm, need, 0.05, 15.0)
     stance = axis_angle_to_matrix(stance_pose("sides").double())
     assert n == 17  # arrives 0.2 s (3 frames) before the object moves
     assert torch.allclose(out[0, J["right_shoulder"]], stance[J["right_shoulder"] - 1], atol=1e-6)
@@ -246,10 +246,10 @@ def test_reach_in_starts_from_the_stance():
     changed = (out - rm).abs().sum((-1, -2)).amax(0) > 1e-9
     assert set(np.flatnonzero(changed.numpy())) <= set(ARM_JOINTS)
     # far hands, or no time to reach: nothing changes
-    assert reach_in(rm, need, np.full(T, 0.3), 15.0)[1] == 0
+    assert reach_in(rm, need, 0.3, 15.0)[1] == 0
     short = np.zeros(T, bool)
     short[8:] = True
-    assert reach_in(rm, short, np.full(T, 0.05), 15.0)[1] == 0
+    assert reach_in(rm, short, 0.05, 15.0)[1] == 0
 
 
 def test_plant_feet_holds_a_standing_foot_and_lets_a_step_go(body):
