@@ -241,7 +241,7 @@ def _open_fingers(rotmats: torch.Tensor, opening: np.ndarray | None) -> torch.Te
 def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
          obj_transl: torch.Tensor, sdf, contact_ids: dict, on_m: float = 0.01, gap: int = 2, min_len: int = 3,
          ramp: int = 4, depen: bool = True, settle_gap: float | None = 0.001, support: int = 15,
-         close=None, shape_frames: int = 5) -> LockPlan:
+         close=None, shape_frames: int = 5, not_before: int = 0) -> LockPlan:
     """The lock plan of one motion: rotmats (T, 55, 3, 3), transl (T, 3), the object's poses
     (T, 3, 3), (T, 3) and SDF grid (object frame); ``contact_ids`` {hand: vertex ids v_s}.
     ``depen``: an anchor hand that still sinks into the object is moved out (``depenetrate``);
@@ -255,7 +255,9 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
     would go through; (rel_rot, rel_pos, fingers, ("span", f, g)): a new hand held in f..g only),
     or finds none that holds (None: the anchor is then the one chosen without preferring holding
     frames); ``other`` is the other
-    hand's object-frame vertices at the anchor frame where it is on the object all along, else None."""
+    hand's object-frame vertices at the anchor frame where it is on the object all along, else None.
+    ``not_before``: no hand is held before this frame (the hands reach from a stance until then:
+    ``posture.reach_in``; the ramp onto the grip ends there)."""
     T = rotmats.shape[0]
     b = betas.reshape(1, -1).float()
     hand_sets = {0: body.vertex_set("left_hand"), 1: body.vertex_set("right_hand")}
@@ -301,6 +303,9 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
         if support > 0:  # only a moving object needs a hand (a still one may rest on a higher surface)
             mv = moving_frames(Rt.double().numpy(), tt.double().numpy())
             held = bridge_gaps(overlap_handovers(extend_to_support(near, mv, support), mv, ramp + 2, support), mv)
+        if not_before > 0:
+            held = held.copy()
+            held[:not_before] = False
         rest = body.rest_joints(b)[0]
         st = {}  # per hand with segments: its anchors (wrist rotation, position, fingers per segment)
         for h in (0, 1):
@@ -1006,7 +1011,8 @@ def lock_result(scene, res, cancel=None, settle_gap: float | None = 0.001, suppo
     for i in range(res.rotmats.shape[0]):
         check_cancel(cancel)
         lp = plan(scene.body, scene.betas, res.rotmats[i], res.transl[i], scene.obj_rot, scene.obj_transl, scene.sdf,
-                  scene.hand_ids, settle_gap=settle_gap, support=support, close=closer)
+                  scene.hand_ids, settle_gap=settle_gap, support=support, close=closer,
+                  not_before=res.reached[i] if i < len(res.reached) else 0)
         if upright:
             from .posture import upright as set_upright
 

@@ -163,14 +163,19 @@ def start_distance(scene, res, i: int) -> float:
 
 
 def reach_pass(scene, res, cancel=None) -> None:
-    """``reach_in`` for every candidate (``sampling.SampleResult``, 15 Hz, in place)."""
+    """``reach_in`` for every candidate (``sampling.SampleResult``, 15 Hz, in place); the frame
+    each one's hands arrive in ``res.reached`` (0: no reach), before which the grasp lock holds
+    neither hand."""
     from .guidance import check_cancel
     from .metrics import need_hand_frames
 
     need = need_hand_frames(scene.obj_rot.double().numpy(), scene.obj_transl.double().numpy())
+    reached = []
     for i in range(res.rotmats.shape[0]):
         check_cancel(cancel)
-        res.rotmats[i], _ = reach_in(res.rotmats[i], need, start_distance(scene, res, i), 15.0)
+        res.rotmats[i], end = reach_in(res.rotmats[i], need, start_distance(scene, res, i), 15.0)
+        reached.append(end)
+    res.reached = reached
 
 
 def upright(rotmats: torch.Tensor, max_back_deg: float = MAX_BACK_DEG, max_side_deg: float = MAX_SIDE_DEG

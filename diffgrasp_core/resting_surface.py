@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from scipy.ndimage import uniform_filter1d
+from scipy.ndimage import maximum_filter1d, uniform_filter1d
 
 from .metrics import moving_frames, need_hand_frames
 
 REACH = 0.10  # m: the surface is known to be there within this of the object's footprint
 ALLOW = 0.002  # m: how far below it a hand vertex may be
+EASE = 3  # frames each side over which a lift is eased in and out (0.2 s at the sampler's 15 Hz)
 
 
 def resting_planes(obj_rot: np.ndarray, obj_transl: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -40,7 +41,7 @@ def lift_above(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.T
                planes: tuple | None = None) -> tuple[torch.Tensor, dict]:
     """Frames the lock does not hold fully (``held`` (T, 2) weights) where a hand near the resting
     object is below its surface by more than ALLOW: that hand is moved straight up until clear
-    (the lift averaged over +-2 frames, at least its own per frame), its rotation and fingers
+    (the lift eased in and out over ``EASE`` frames each side, at least its own per frame), its rotation and fingers
     unchanged. ``planes``: ``resting_planes`` of these frames when already known (a part of a
     longer motion: rest is judged over the whole). Returns rotmats and the frames moved per hand."""
     from .grasp_lock import shift_hands
@@ -75,8 +76,9 @@ def lift_above(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.T
                 depth = z0[t] - float(v[near, 2].min())
                 if depth > ALLOW:
                     lift[t] = depth + ALLOW
-        if lift.any():
-            shifts[h] = up * np.maximum(uniform_filter1d(lift, 5, mode="constant"), lift)[:, None]
+        if lift.any():  # eased in and out over the frames around (a hand rises over the table as it comes)
+            ease = uniform_filter1d(maximum_filter1d(lift, 2 * EASE + 1, mode="constant"), 2 * EASE + 1, mode="constant")
+            shifts[h] = up * np.maximum(ease, lift)[:, None]
     rm, moved = shift_hands(body, betas, rotmats, transl, obj_rot, obj_transl, out, shifts, held)
     return rm, {"lifted_frames": moved}
 

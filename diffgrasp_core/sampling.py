@@ -112,6 +112,7 @@ class SampleResult:
     seeds: list
     timings: dict
     reports: list = field(default_factory=list)
+    reached: list = field(default_factory=list)  # per candidate, the frame its hands arrive from a stance (posture.reach_pass)
 
 
 def window_starts(L: int, T: int, overlap: int) -> list[int]:

@@ -295,6 +295,19 @@ def test_the_hand_opens_before_a_hold_and_after_it_only_the_fingers_move():
     assert torch.allclose(out[12][list(fmt.RIGHT_HAND_JOINTS)], opened, atol=1e-6)
 
 
+def test_no_hand_is_held_before_the_reach_arrives(scene):
+    """``not_before`` (the frame the hands arrive from a stance, ``posture.reach_in``): the hold
+    starts there, its ramp onto the grip ends there, nothing is pulled onto the grip earlier."""
+    body, rm, tr, R, t, sdf, ids = scene
+    lp = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t, sdf, ids, support=0, shape_frames=0, not_before=12)
+    (a, z, k), = lp.segments[1]
+    assert a == 12 and z == 23 and a <= k <= z
+    w = lp.weight[:, 1]
+    assert (w[:8] == 0).all() and (w[12:] == 1).all()
+    assert ((w[8:12] > 0) & (w[8:12] < 1)).all() and (np.diff(w[8:13]) > 0).all()  # the ramp, rising to the arrival
+    assert (lp.weight[:, 0] == 0).all()
+
+
 def test_a_hand_through_the_table_a_resting_object_stands_on_is_lifted_out(scene):
     """The box rests still (no hand needed) on a table whose top is just above the hand's lowest
     vertex: the hand is lifted until clear; nothing else moves; a box on the floor changes nothing."""
