@@ -1038,5 +1038,9 @@ def lock_result(scene, res, cancel=None, settle_gap: float | None = 0.001, suppo
                 res.rotmats[i], _ = lock(scene.body, scene.betas, sampled, res.transl[i], scene.obj_rot,
                                          scene.obj_transl, scene.sdf, lp, lean=lean,
                                          surface_points=scene.geom.surface_points, cancel=cancel)
+        if i < len(res.reached) and res.reached[i] > 0:  # the reach from the stance ends on the grip
+            from .posture import reach_from_stance
+
+            res.rotmats[i] = reach_from_stance(res.rotmats[i], res.reached[i], 15.0)
         plans.append(lp)
     return plans

@@ -342,34 +342,37 @@ def reach_in(rotmats: torch.Tensor, need: np.ndarray, start_dist: float, fps: fl
     need a hand; start_dist the nearest hand vertex's distance from the object at the first frame
     (m, ``start_distance``). When a hand is already within ``START_NEAR_M`` of it and the object rests for at
     least ``MIN_REACH_S`` + 0.2 s first, the arms start in the relaxed stance
-    (``data.ik.stance_pose``) and turn (a minimum-jerk blend of each joint's rotation, over up to
-    ``REACH_S``) into the sampled arms, which they meet 0.2 s before the object moves. Returns
-    (rotmats, frames changed); nothing changes otherwise."""
-    from .data.ik import stance_pose
-    from .rotations import axis_angle_to_matrix
-
-    T = len(need)
+    (``data.ik.stance_pose``) and turn (``reach_from_stance``) into the sampled arms, which they
+    meet 0.2 s before the object moves. Returns (rotmats, the frame they meet: 0 where nothing
+    changes)."""
     if not need.any() or start_dist >= START_NEAR_M:
         return rotmats, 0
     end = int(np.argmax(need)) - int(round(0.2 * fps))  # the hand arrives 0.2 s before the object moves
     if end < int(round(MIN_REACH_S * fps)):
         return rotmats, 0
+    return reach_from_stance(rotmats, end, fps), int(end)
+
+
+def reach_from_stance(rotmats: torch.Tensor, end: int, fps: float) -> torch.Tensor:
+    """The arms (``ARM_JOINTS``) in frames 0..end-1 replaced by a minimum-jerk turn of each joint's
+    rotation from the relaxed stance (``data.ik.stance_pose``; held until the turn starts, at most
+    ``REACH_S`` before ``end``) to its rotation at frame ``end``; nothing else changes. Run again
+    after the grasp lock (``grasp_lock.lock_result``), the reach ends on the grip itself."""
+    from .data.ik import stance_pose
+    from .rotations import axis_angle_to_matrix
+
     start = max(0, end - int(round(REACH_S * fps)))
     stance = axis_angle_to_matrix(stance_pose("sides"))  # (21, 3, 3), joints 1..21
     out = rotmats.clone()
-    u = np.clip((np.arange(T) - start) / max(end - start, 1), 0, 1)
+    u = np.clip((np.arange(end) - start) / max(end - start, 1), 0, 1)
     w = torch.as_tensor(u ** 3 * (10 - 15 * u + 6 * u ** 2))
-    frames = torch.arange(0, end)
     for j in ARM_JOINTS:
-        q0 = _quats_of(stance[j - 1].expand(len(frames), 3, 3))
-        q1 = _quats_of(rotmats[frames, j])
-        for k in range(1, len(q1)):  # one continuous sign along the clip (no flip between frames)
-            if (q1[k] * q1[k - 1]).sum() < 0:
-                q1[k] = -q1[k]
-        if (q1[-1] * q0[-1]).sum() < 0:
+        q0 = _quats_of(stance[j - 1].expand(end, 3, 3))
+        q1 = _quats_of(rotmats[end, j].expand(end, 3, 3))
+        if (q1[0] * q0[0]).sum() < 0:
             q1 = -q1
-        out[frames, j] = _slerp_rot(q0, q1, w[frames]).to(rotmats.dtype)
-    return out, int(end)
+        out[:end, j] = _slerp_rot(q0, q1, w).to(rotmats.dtype)
+    return out
 
 
 def _quats_of(R: torch.Tensor) -> torch.Tensor:

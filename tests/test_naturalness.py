@@ -238,6 +238,8 @@ def test_reach_in_starts_from_the_stance():
     rm = axis_angle_to_matrix(torch.as_tensor(p))
     need = np.zeros(T, bool)
     need[20:] = True  # rests 20 frames (1.3 s), then moves
+    from diffgrasp_core.posture import reach_from_stance
+
     out, n = reach_in(rm, need, 0.05, 15.0)
     stance = axis_angle_to_matrix(stance_pose("sides").double())
     assert n == 17  # arrives 0.2 s (3 frames) before the object moves
@@ -250,6 +252,17 @@ def test_reach_in_starts_from_the_stance():
     short = np.zeros(T, bool)
     short[8:] = True
     assert reach_in(rm, short, 0.05, 15.0)[1] == 0
+    # the reach goes to the arm's pose at the arrival, whatever the arm did before it (run again
+    # after the grasp lock, it ends on the grip): speeds rise and fall once, no second push
+    wobble = p.copy()
+    wobble[:17, J["right_shoulder"], 2] += 0.5 * np.sin(np.arange(17))
+    rm2 = axis_angle_to_matrix(torch.as_tensor(wobble))
+    out2 = reach_from_stance(rm2, 17, 15.0)
+    assert torch.allclose(out2, out)
+    ang = [float(torch.linalg.matrix_norm(out2[k + 1, J["right_shoulder"]] - out2[k, J["right_shoulder"]]))
+           for k in range(17)]
+    peak = int(np.argmax(ang))
+    assert 0 < peak < 16 and all(np.diff(ang[:peak + 1]) >= -1e-9) and all(np.diff(ang[peak:]) <= 1e-9)
 
 
 def test_plant_feet_holds_a_standing_foot_and_lets_a_step_go(body):
