@@ -21,7 +21,8 @@ z-up. Definitions:
 - elbow_flex_deg: median elbow flexion (0 = straight) of the hands in contact while the object
   is within 45 cm of the chest.
 - mouth_cm: over the frames the object is brought to the mouth (its centre within
-  ``MOUTH_NEAR_M`` of the lips and ``MOUTH_BAND_M`` of their height), the median distance from
+  ``MOUTH_NEAR_M`` of the lips, ``MOUTH_BAND_M`` of their height and before the face,
+  ``before_face``: not at the ear), the median distance from
   the lips to its rim (``rim_points``: its top as it stands at the first frame); NaN when it
   never is. The lips are a point from the eyes and the head's pose.
 - pops_upper_body: the same, over the trunk, neck, head and arms only (a stepping knee bends
@@ -42,6 +43,7 @@ POP_RAD_S2 = 50.0  # rad/s^2: 2.5x the largest in 100 ground-truth clips (19.6; 
 MOUTH_NEAR_M = 0.45  # m: the object's centre this near the lips and at their height: brought to the mouth
 MOUTH_BAND_M = 0.15  # m: "at their height": the centre at most this far above or below the lips
 RIM_BAND_M = 0.015  # m: a rim is the object's surface this near its top
+MOUTH_FRONT_DEG = 70.0  # at the mouth, the object is before the face: within this of the head's forward, seen from above
 MOUTH_OFFSET = np.array([0.0, -0.065, 0.03])  # lips from the eyes' midpoint, head frame (y up, z forward)
 
 
@@ -88,6 +90,16 @@ def rim_points(surface_points: np.ndarray, obj_rot0: np.ndarray) -> np.ndarray:
     lips meet it."""
     h = np.asarray(surface_points) @ np.asarray(obj_rot0)[2]
     return np.asarray(surface_points)[h >= h.max() - RIM_BAND_M]
+
+
+def before_face(centre: np.ndarray, mouth: np.ndarray, head_fwd: np.ndarray) -> np.ndarray:
+    """(T,) 0..1: how far the object's centre lies before the face (1 within ``MOUTH_FRONT_DEG`` of
+    the head's forward direction seen from above, 0 beyond 15 degrees more: beside the head, at
+    the ear, or behind it)."""
+    d = (np.asarray(centre) - mouth)[:, :2]
+    f = np.asarray(head_fwd)[:, :2]
+    ang = _angle(np.concatenate([d, np.zeros((len(d), 1))], 1), np.concatenate([f, np.zeros((len(f), 1))], 1))
+    return np.clip((MOUTH_FRONT_DEG + 15.0 - ang) / 15.0, 0.0, 1.0)
 
 
 def mouth_points(joints: np.ndarray, glob: np.ndarray) -> np.ndarray:
@@ -190,7 +202,8 @@ def naturalness_metrics(m: MotionGeometry) -> dict[str, float]:
 
     # mouth
     mouth = mouth_points(jts, glob)
-    at = (np.linalg.norm(centre - mouth, axis=-1) < MOUTH_NEAR_M) & (np.abs(centre[:, 2] - mouth[:, 2]) < MOUTH_BAND_M)
+    at = (np.linalg.norm(centre - mouth, axis=-1) < MOUTH_NEAR_M) & (np.abs(centre[:, 2] - mouth[:, 2]) < MOUTH_BAND_M) \
+        & (before_face(centre, mouth, glob[:, J["head"], :, 2]) > 0.5)
     out["mouth_cm"] = float("nan")
     if at.any():
         rim = rim_points(m.obj.surface_points, m.obj_rot[0])

@@ -218,6 +218,7 @@ def _tilt_spine(R: np.ndarray, axis: np.ndarray, angle: np.ndarray) -> None:
 
 
 MOUTH_RAMP_M = 0.10  # m: the object fully at the mouth this much nearer than ``naturalness.MOUTH_NEAR_M``
+MOUTH_DWELL_S = 0.3  # s: kept at the mouth at least this long (passing the face is not drinking)
 LIP_GAP_M = 0.012  # m: the lips stop this far from the object's surface (on the rim, not in it)
 MOUTH_MAX_RAD = {"spine": 0.15, "neck": 0.35, "head": 0.30}  # per axis, per joint
 MOUTH_JOINTS = SPINE + (J["neck"], J["head"])
@@ -227,16 +228,24 @@ MOUTH_SPINE_COST = 4.0  # a spine joint's bend costs this many times the neck's 
 def mouth_weights(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, centre: np.ndarray,
                   fps: float) -> np.ndarray:
     """(T,) 0..1: how fully the object is brought to the mouth (its centre within MOUTH_NEAR_M of
-    the lips and within MOUTH_BAND_M of their height, ``naturalness``), eased in and out over 0.3 s."""
+    the lips, within MOUTH_BAND_M of their height and before the face, ``naturalness``: an object
+    held at the ear is not; for at least ``MOUTH_DWELL_S``: one passing the face is not), eased in
+    and out over 0.3 s."""
     from scipy.ndimage import gaussian_filter1d
 
-    from .naturalness import MOUTH_BAND_M, MOUTH_NEAR_M
+    from .metrics import _runs
+    from .naturalness import MOUTH_BAND_M, MOUTH_NEAR_M, before_face, global_rotations
 
     with torch.no_grad():
         mouth, _ = _mouth_and_chest(body, betas, rotmats.to(body.v_template.dtype), transl.to(body.v_template.dtype))
+    head_fwd = global_rotations(rotmats[:, :J["head"] + 1].double().numpy())[:, J["head"], :, 2]
     d = np.linalg.norm(np.asarray(centre) - mouth, axis=-1)
     level = np.clip((MOUTH_BAND_M - np.abs(np.asarray(centre)[:, 2] - mouth[:, 2])) / (0.5 * MOUTH_BAND_M), 0, 1)
-    w = np.clip((MOUTH_NEAR_M - d) / MOUTH_RAMP_M, 0, 1) * level
+    w = np.clip((MOUTH_NEAR_M - d) / MOUTH_RAMP_M, 0, 1) * level * before_face(centre, mouth, head_fwd)
+    dwell = max(1, int(round(MOUTH_DWELL_S * fps)))
+    for a, b in _runs(w > 0):  # brought there and kept a moment, not passing the face on its way elsewhere
+        if not any(z - y + 1 >= dwell for y, z in _runs(w[a:b + 1] > 0.5)):
+            w[a:b + 1] = 0.0
     if not (w > 0).any():
         return w
     return np.clip(gaussian_filter1d(w, 0.1 * fps, mode="nearest") * 1.5, 0, 1) * (gaussian_filter1d(w, 0.1 * fps) > 0.02)
@@ -354,10 +363,11 @@ def reach_in(rotmats: torch.Tensor, need: np.ndarray, start_dist: float, fps: fl
 
 
 def reach_from_stance(rotmats: torch.Tensor, end: int, fps: float) -> torch.Tensor:
-    """The arms (``ARM_JOINTS``) in frames 0..end-1 replaced by a minimum-jerk turn of each joint's
-    rotation from the relaxed stance (``data.ik.stance_pose``; held until the turn starts, at most
-    ``REACH_S`` before ``end``) to its rotation at frame ``end``; nothing else changes. Run again
-    after the grasp lock (``grasp_lock.lock_result``), the reach ends on the grip itself."""
+    """The arms (``ARM_JOINTS``) and the spine in frames 0..end-1 replaced by a minimum-jerk turn
+    of each joint's rotation from the relaxed stance (``data.ik.stance_pose``: the spine upright;
+    held until the turn starts, at most ``REACH_S`` before ``end``) to its rotation at frame
+    ``end``: the trunk leans in with the reach; nothing else changes. Run again after the grasp
+    lock (``grasp_lock.lock_result``), the reach ends on the grip itself."""
     from .data.ik import stance_pose
     from .rotations import axis_angle_to_matrix
 
@@ -366,7 +376,7 @@ def reach_from_stance(rotmats: torch.Tensor, end: int, fps: float) -> torch.Tens
     out = rotmats.clone()
     u = np.clip((np.arange(end) - start) / max(end - start, 1), 0, 1)
     w = torch.as_tensor(u ** 3 * (10 - 15 * u + 6 * u ** 2))
-    for j in ARM_JOINTS:
+    for j in ARM_JOINTS + SPINE:  # the trunk leans in with the reach, from upright
         q0 = _quats_of(stance[j - 1].expand(end, 3, 3))
         q1 = _quats_of(rotmats[end, j].expand(end, 3, 3))
         if (q1[0] * q0[0]).sum() < 0:

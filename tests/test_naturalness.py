@@ -135,12 +135,14 @@ def test_elbow_mouth_and_steps(body, cube):
     at_mouth = lips + np.array([0.0, -half - 0.01, -half + 0.005])
     out = naturalness_metrics(_geometry(body, poses, cube, at_mouth))
     assert 0.5 < out["mouth_cm"] < 3.0
-    # the same object held at lip height 30 cm to the side of the face: it reads ~30 cm, not its closest pass
-    beside = lips + np.array([0.30, -0.05, 0.0])
-    beside[:5] = lips[:5] + np.array([0.0, -half - 0.01, -half + 0.005])  # (passing the lips for a moment)
-    far = naturalness_metrics(_geometry(body, poses, cube, beside))["mouth_cm"]
+    # the same object held at lip height 30 cm before the face: it reads ~30 cm, not its closest pass
+    ahead = lips + np.array([0.0, -0.30, 0.0])
+    ahead[:5] = lips[:5] + np.array([0.0, -half - 0.01, -half + 0.005])  # (passing the lips for a moment)
+    far = naturalness_metrics(_geometry(body, poses, cube, ahead))["mouth_cm"]
     assert far > 25
     assert np.isnan(naturalness_metrics(m)["mouth_cm"])  # never near the head
+    at_ear = lips + np.array([0.10, 0.04, 0.03])  # beside the head: at the ear, not the mouth
+    assert np.isnan(naturalness_metrics(_geometry(body, poses, cube, at_ear))["mouth_cm"])
     # feet: one lift of the left foot -> one step; planted feet do not skate
     lift = poses.copy()
     lift[15:25, J["left_hip"], 0] = -0.5
@@ -238,7 +240,7 @@ def test_reach_in_starts_from_the_stance():
     rm = axis_angle_to_matrix(torch.as_tensor(p))
     need = np.zeros(T, bool)
     need[20:] = True  # rests 20 frames (1.3 s), then moves
-    from diffgrasp_core.posture import reach_from_stance
+    from diffgrasp_core.posture import SPINE, reach_from_stance
 
     out, n = reach_in(rm, need, 0.05, 15.0)
     stance = axis_angle_to_matrix(stance_pose("sides").double())
@@ -246,7 +248,14 @@ def test_reach_in_starts_from_the_stance():
     assert torch.allclose(out[0, J["right_shoulder"]], stance[J["right_shoulder"] - 1], atol=1e-6)
     assert torch.allclose(out[17:], rm[17:])  # from the arrival on, the sampled motion
     changed = (out - rm).abs().sum((-1, -2)).amax(0) > 1e-9
-    assert set(np.flatnonzero(changed.numpy())) <= set(ARM_JOINTS)
+    assert set(np.flatnonzero(changed.numpy())) <= set(ARM_JOINTS + SPINE)
+    # a trunk bent toward the object at the arrival starts upright and leans in with the reach
+    bent = p.copy()
+    bent[:, J["spine2"], 0] = 0.4
+    rm_b = axis_angle_to_matrix(torch.as_tensor(bent))
+    out_b, _ = reach_in(rm_b, need, 0.05, 15.0)
+    assert torch.allclose(out_b[0, J["spine2"]], torch.eye(3, dtype=out_b.dtype), atol=1e-6)
+    assert torch.allclose(out_b[17:], rm_b[17:])
     # far hands, or no time to reach: nothing changes
     assert reach_in(rm, need, 0.3, 15.0)[1] == 0
     short = np.zeros(T, bool)
@@ -365,6 +374,10 @@ def test_to_mouth_brings_the_lips_to_the_rim_and_only_there(body):
     to_rim = np.linalg.norm(local[:, None] - rim[None], axis=-1).min(1)
     assert to_rim.min() < LIP_GAP_M + 0.02
     assert sdf.query(torch.as_tensor(local, dtype=torch.float32)).numpy().min() > 0.0
+    # held at the ear (beside the head, a little behind the lips): not brought to the mouth
+    rm4, transl4, R4, t4, centre4, sdf4 = _cup_near_mouth(body, [0.09, 0.03, 0.04])
+    out4, n4 = to_mouth(body, torch.zeros(10), rm4, transl4, R4, t4, sdf4, centre4)
+    assert n4 == 0 and torch.equal(out4, rm4)
     # an object 60 cm away all along is not at the mouth: nothing changes
     rm2, transl2, R2, t2, centre2, sdf2 = _cup_near_mouth(body, [0.0, -0.6, 0.0])
     out2, n2 = to_mouth(body, torch.zeros(10), rm2, transl2, R2, t2, sdf2, centre2)
