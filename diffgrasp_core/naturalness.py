@@ -21,8 +21,8 @@ z-up. Definitions:
 - elbow_flex_deg: median elbow flexion (0 = straight) of the hands in contact while the object
   is within 45 cm of the chest.
 - mouth_cm: over the frames the object is brought to the mouth (its centre within
-  ``MOUTH_NEAR_M`` of the lips, ``MOUTH_BAND_M`` of their height and before the face,
-  ``before_face``: not at the ear), the median distance from
+  ``MOUTH_NEAR_M`` of the lips and ``MOUTH_BAND_M`` of their height, not at an ear,
+  ``away_from_ears``), the median distance from
   the lips to its rim (``rim_points``: its top as it stands at the first frame); NaN when it
   never is. The lips are a point from the eyes and the head's pose.
 - pops_upper_body: the same, over the trunk, neck, head and arms only (a stepping knee bends
@@ -43,7 +43,9 @@ POP_RAD_S2 = 50.0  # rad/s^2: 2.5x the largest in 100 ground-truth clips (19.6; 
 MOUTH_NEAR_M = 0.45  # m: the object's centre this near the lips and at their height: brought to the mouth
 MOUTH_BAND_M = 0.15  # m: "at their height": the centre at most this far above or below the lips
 RIM_BAND_M = 0.015  # m: a rim is the object's surface this near its top
-MOUTH_FRONT_DEG = 70.0  # at the mouth, the object is before the face: within this of the head's forward, seen from above
+EAR_OFFSETS = np.array([[0.075, 0.02, -0.01], [-0.075, 0.02, -0.01]])  # ears from the head joint, head frame (x left)
+EAR_NEAR_M = 0.10  # m: an object's centre this near an ear is held to the ear, not the mouth
+EAR_RAMP_M = 0.04
 MOUTH_OFFSET = np.array([0.0, -0.065, 0.03])  # lips from the eyes' midpoint, head frame (y up, z forward)
 
 
@@ -92,14 +94,12 @@ def rim_points(surface_points: np.ndarray, obj_rot0: np.ndarray) -> np.ndarray:
     return np.asarray(surface_points)[h >= h.max() - RIM_BAND_M]
 
 
-def before_face(centre: np.ndarray, mouth: np.ndarray, head_fwd: np.ndarray) -> np.ndarray:
-    """(T,) 0..1: how far the object's centre lies before the face (1 within ``MOUTH_FRONT_DEG`` of
-    the head's forward direction seen from above, 0 beyond 15 degrees more: beside the head, at
-    the ear, or behind it)."""
-    d = (np.asarray(centre) - mouth)[:, :2]
-    f = np.asarray(head_fwd)[:, :2]
-    ang = _angle(np.concatenate([d, np.zeros((len(d), 1))], 1), np.concatenate([f, np.zeros((len(f), 1))], 1))
-    return np.clip((MOUTH_FRONT_DEG + 15.0 - ang) / 15.0, 0.0, 1.0)
+def away_from_ears(centre: np.ndarray, joints: np.ndarray, glob: np.ndarray) -> np.ndarray:
+    """(T,) 0..1: 0 where the object's centre is within ``EAR_NEAR_M`` of an ear (a phone held to
+    it), 1 from ``EAR_RAMP_M`` farther: an object brought to the head elsewhere is at the mouth."""
+    ears = joints[:, J["head"], None] + np.einsum("tij,ej->tei", glob[:, J["head"]], EAR_OFFSETS)
+    d = np.linalg.norm(np.asarray(centre)[:, None] - ears, axis=-1).min(1)
+    return np.clip((d - EAR_NEAR_M) / EAR_RAMP_M, 0.0, 1.0)
 
 
 def mouth_points(joints: np.ndarray, glob: np.ndarray) -> np.ndarray:
@@ -203,7 +203,7 @@ def naturalness_metrics(m: MotionGeometry) -> dict[str, float]:
     # mouth
     mouth = mouth_points(jts, glob)
     at = (np.linalg.norm(centre - mouth, axis=-1) < MOUTH_NEAR_M) & (np.abs(centre[:, 2] - mouth[:, 2]) < MOUTH_BAND_M) \
-        & (before_face(centre, mouth, glob[:, J["head"], :, 2]) > 0.5)
+        & (away_from_ears(centre, jts, glob) > 0.5)
     out["mouth_cm"] = float("nan")
     if at.any():
         rim = rim_points(m.obj.surface_points, m.obj_rot[0])

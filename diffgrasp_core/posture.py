@@ -228,20 +228,24 @@ MOUTH_SPINE_COST = 4.0  # a spine joint's bend costs this many times the neck's 
 def mouth_weights(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, centre: np.ndarray,
                   fps: float) -> np.ndarray:
     """(T,) 0..1: how fully the object is brought to the mouth (its centre within MOUTH_NEAR_M of
-    the lips, within MOUTH_BAND_M of their height and before the face, ``naturalness``: an object
-    held at the ear is not; for at least ``MOUTH_DWELL_S``: one passing the face is not), eased in
+    the lips, within MOUTH_BAND_M of their height and not at an ear, ``naturalness``: a phone held
+    to the ear is not; for at least ``MOUTH_DWELL_S``: one passing the face is not), eased in
     and out over 0.3 s."""
     from scipy.ndimage import gaussian_filter1d
 
     from .metrics import _runs
-    from .naturalness import MOUTH_BAND_M, MOUTH_NEAR_M, before_face, global_rotations
+    from .naturalness import MOUTH_BAND_M, MOUTH_NEAR_M, away_from_ears, global_rotations
 
+    dt = body.v_template.dtype
     with torch.no_grad():
-        mouth, _ = _mouth_and_chest(body, betas, rotmats.to(body.v_template.dtype), transl.to(body.v_template.dtype))
-    head_fwd = global_rotations(rotmats[:, :J["head"] + 1].double().numpy())[:, J["head"], :, 2]
+        mouth, _ = _mouth_and_chest(body, betas, rotmats.to(dt), transl.to(dt))
+        b = torch.as_tensor(betas).reshape(1, -1).to(dt)
+        jts, _ = body.forward_kinematics(rotmats[:, :22].to(dt), body.rest_joints(b)[0, None, :22].expand(len(rotmats), -1, -1))
+    jts = jts.double().numpy() + transl.double().numpy()[:, None]
+    glob = global_rotations(rotmats[:, :J["head"] + 1].double().numpy())
     d = np.linalg.norm(np.asarray(centre) - mouth, axis=-1)
     level = np.clip((MOUTH_BAND_M - np.abs(np.asarray(centre)[:, 2] - mouth[:, 2])) / (0.5 * MOUTH_BAND_M), 0, 1)
-    w = np.clip((MOUTH_NEAR_M - d) / MOUTH_RAMP_M, 0, 1) * level * before_face(centre, mouth, head_fwd)
+    w = np.clip((MOUTH_NEAR_M - d) / MOUTH_RAMP_M, 0, 1) * level * away_from_ears(centre, jts, glob)
     dwell = max(1, int(round(MOUTH_DWELL_S * fps)))
     for a, b in _runs(w > 0):  # brought there and kept a moment, not passing the face on its way elsewhere
         if not any(z - y + 1 >= dwell for y, z in _runs(w[a:b + 1] > 0.5)):
