@@ -308,13 +308,12 @@ def test_no_hand_is_held_before_the_reach_arrives(scene):
     assert (lp.weight[:, 0] == 0).all()
 
 
-def test_a_hand_through_the_table_a_resting_object_stands_on_is_lifted_out(scene):
-    """The box rests still (no hand needed) on a table whose top is just above the hand's lowest
-    vertex: the hand is lifted until clear; nothing else moves; a box on the floor changes nothing."""
+def _box_on_a_table_by_the_hand(scene, dx: float, dz: float):
+    """A 6 cm box resting still beside the fixture's right hand, ``dx`` to its side, on a table
+    ``dz`` above the hand's lowest vertex: (body, rm, tr, hand ids, lowest z, R, t, sdf, geometry)."""
     import trimesh
 
     from diffgrasp_core.geometry import object_from_arrays
-    from diffgrasp_core.resting_surface import ALLOW, lift_above
 
     body, rm, tr = scene[0], scene[1], scene[2]
     T = rm.shape[0]
@@ -325,11 +324,21 @@ def test_a_hand_through_the_table_a_resting_object_stands_on_is_lifted_out(scene
     box = trimesh.creation.box((0.06, 0.06, 0.06))
     box.apply_translation([0, 0, 0.03])  # base at its origin
     g = object_from_arrays(box.vertices, box.faces, "box")
-    sdf = g.sdf_grid(48)
     P = v[0].double().mean(0).numpy()
     R = torch.eye(3, dtype=torch.float64).repeat(T, 1, 1)
     t = torch.zeros(T, 3, dtype=torch.float64)
-    t[:] = torch.as_tensor([P[0] + 0.05, P[1], low + 0.02])  # beside the hand, standing 2 cm above its lowest point
+    t[:] = torch.as_tensor([P[0] + dx, P[1], low + dz])
+    return body, rm, tr, hand, low, R, t, g.sdf_grid(48), g
+
+
+def test_a_hand_through_the_table_a_resting_object_stands_on_is_lifted_out(scene):
+    """The box rests still (no hand needed) on a table whose top is just above the hand's lowest
+    vertex: the hand is lifted until clear; nothing else moves; a box on the floor changes nothing."""
+    from diffgrasp_core.resting_surface import ALLOW, lift_above
+
+    # beside the hand, standing 2 cm above its lowest point
+    body, rm, tr, hand, low, R, t, sdf, g = _box_on_a_table_by_the_hand(scene, 0.05, 0.02)
+    T = rm.shape[0]
     out, rep = lift_above(body, torch.zeros(10), rm, tr, R.float(), t.float(), sdf, g.surface_points)
     assert rep["lifted_frames"][1] == T and rep["lifted_frames"][0] == 0
     with torch.no_grad():
@@ -347,27 +356,11 @@ def test_a_hand_lifted_nearer_the_object_is_lifted_again_until_clear(scene):
     """A table 6 cm above the hand's lowest vertex, the box 9 cm beside the hand: one lift brings
     fingertips that were beyond the table's known extent into it, still below its top (one pass
     leaves them ~1 cm under); ``lift_clear`` lifts again until the whole hand is above."""
-    import trimesh
-
-    from diffgrasp_core.geometry import object_from_arrays
     from diffgrasp_core.resting_surface import ALLOW, lift_clear
 
-    body, rm, tr = scene[0], scene[1], scene[2]
-    T = rm.shape[0]
-    hand = body.vertex_set("right_hand")
-    with torch.no_grad():
-        v = body(rm, torch.zeros(1, 10), tr, vertices=hand).vertices
-    low = float(v[0, :, 2].min())
-    box = trimesh.creation.box((0.06, 0.06, 0.06))
-    box.apply_translation([0, 0, 0.03])
-    g = object_from_arrays(box.vertices, box.faces, "box")
-    sdf = g.sdf_grid(48)
-    P = v[0].double().mean(0).numpy()
-    R = torch.eye(3, dtype=torch.float64).repeat(T, 1, 1)
-    t = torch.zeros(T, 3, dtype=torch.float64)
-    t[:] = torch.as_tensor([P[0] + 0.09, P[1], low + 0.06])
+    body, rm, tr, hand, low, R, t, sdf, g = _box_on_a_table_by_the_hand(scene, 0.09, 0.06)
     out, rep = lift_clear(body, torch.zeros(10), rm, tr, R.float(), t.float(), sdf, g.surface_points)
-    assert rep["lifted_frames"][1] == T
+    assert rep["lifted_frames"][1] == rm.shape[0]
     with torch.no_grad():
         v2 = body(out, torch.zeros(1, 10), tr, vertices=hand).vertices
     assert float(v2[:, :, 2].min()) > low + 0.06 - ALLOW - 5e-4
