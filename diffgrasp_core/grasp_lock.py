@@ -1000,7 +1000,7 @@ def lock_result(scene, res, cancel=None, settle_gap: float | None = 0.001, suppo
     segment's hand is closed on the object with opposition first (``finger_closure``);
     ``upright``: after planning (on the motion as sampled), the trunk is set upright
     (``posture.upright``) before the arms are solved onto the grasps; where the locked hands then
-    bring the object to the mouth, the trunk, neck and head meet its rim (``posture.to_mouth``) and the
+    bring the object to the mouth, the trunk, neck and head meet its rim (``mouth.to_mouth``) and the
     arms are solved again from there."""
     plans = []
     closer = None
@@ -1024,7 +1024,7 @@ def lock_result(scene, res, cancel=None, settle_gap: float | None = 0.001, suppo
         if upright:  # where the locked hands bring the object to the mouth, the head meets it, and the arms
             # are solved again onto the grasps from the trunk that bent (the lock's lean kept)
             from .naturalness import rim_points
-            from .posture import MOUTH_JOINTS, to_mouth
+            from .mouth import MOUTH_JOINTS, to_mouth
 
             centre = (scene.obj_transl.double() + scene.obj_rot.double() @ torch.as_tensor(
                 np.asarray(scene.geom.centroid, np.float64))).numpy()

@@ -318,7 +318,7 @@ def _cup_near_mouth(body, offset, frames=30):
     import trimesh
 
     from diffgrasp_core.geometry import cached_sdf, object_from_arrays
-    from diffgrasp_core.posture import _mouth_and_chest
+    from diffgrasp_core.mouth import _mouth_and_chest
     from diffgrasp_core.rotations import axis_angle_to_matrix
 
     rm = axis_angle_to_matrix(torch.as_tensor(_standing(frames), dtype=torch.float32))
@@ -339,7 +339,7 @@ def _cup_near_mouth(body, offset, frames=30):
 
 def test_to_mouth_brings_the_lips_to_the_rim_and_only_there(body):
     from diffgrasp_core.body.joint_range import BODY_LIMITS_DEG, joint_excess
-    from diffgrasp_core.posture import LIP_GAP_M, MOUTH_JOINTS, _mouth_and_chest, mouth_weights, to_mouth
+    from diffgrasp_core.mouth import LIP_GAP_M, MOUTH_JOINTS, _mouth_and_chest, mouth_weights, to_mouth
 
     rm, transl, R, t, centre, sdf = _cup_near_mouth(body, [0.0, -0.18, -0.04])  # 18 cm ahead, a little low
     before = sdf.query(torch.as_tensor(_mouth_and_chest(body, torch.zeros(10), rm, transl)[0] - centre,
