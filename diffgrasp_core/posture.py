@@ -220,20 +220,25 @@ def _tilt_spine(R: np.ndarray, axis: np.ndarray, angle: np.ndarray) -> None:
 ARM_JOINTS = tuple(J[f"{s}_{k}"] for s in ("left", "right") for k in ("collar", "shoulder", "elbow", "wrist"))
 REACH_S = 0.8  # a reach from the stance takes this long
 START_NEAR_M = 0.10  # a hand this near the object at the first frame did not reach for it (``naturalness``' bar)
-MIN_REACH_S = 0.4  # a shorter rest before the object moves (less the 0.2 s it arrives early) leaves no time to reach
+MIN_REACH_S = 0.35  # a quick reach; a rest shorter than this and ARRIVE_MIN_S leaves no time to reach
+ARRIVE_S = 0.2  # the hands arrive this long before the object moves ...
+ARRIVE_MIN_S = 0.1  # ... or, after a short rest, as little as this
 
 
 def reach_in(rotmats: torch.Tensor, need: np.ndarray, start_dist: float, fps: float) -> tuple[torch.Tensor, int]:
     """A person starts from a stance and reaches. rotmats (T, 55, 3, 3); need (T,) frames that
     need a hand; start_dist the nearest hand vertex's distance from the object at the first frame
     (m, ``start_distance``). When a hand is already within ``START_NEAR_M`` of it and the object rests for at
-    least ``MIN_REACH_S`` + 0.2 s first, the arms start in the relaxed stance
+    least ``MIN_REACH_S`` + ``ARRIVE_MIN_S`` first, the arms start in the relaxed stance
     (``data.ik.stance_pose``) and turn (``reach_from_stance``) into the sampled arms, which they
-    meet 0.2 s before the object moves. Returns (rotmats, the frame they meet: 0 where nothing
+    meet ``ARRIVE_S`` (after a short rest down to ``ARRIVE_MIN_S``) before the object moves. Returns (rotmats, the frame they meet: 0 where nothing
     changes)."""
     if not need.any() or start_dist >= START_NEAR_M:
         return rotmats, 0
-    end = int(np.argmax(need)) - int(round(0.2 * fps))  # the hand arrives 0.2 s before the object moves
+    rest = int(np.argmax(need))  # frames the object rests first
+    # the hand arrives 0.2 s before the object moves; after a short rest as little as 0.1 s before
+    lead = int(round(np.clip(rest / fps - MIN_REACH_S, ARRIVE_MIN_S, ARRIVE_S) * fps))
+    end = rest - lead
     if end < int(round(MIN_REACH_S * fps)):
         return rotmats, 0
     return reach_from_stance(rotmats, end, fps), int(end)

@@ -258,8 +258,11 @@ def test_reach_in_starts_from_the_stance():
     assert torch.allclose(out_b[17:], rm_b[17:])
     # far hands, or no time to reach: nothing changes
     assert reach_in(rm, need, 0.3, 15.0)[1] == 0
+    quick = np.zeros(T, bool)
+    quick[8:] = True  # rests 0.53 s: a quick reach of 0.33 s
+    assert reach_in(rm, quick, 0.05, 15.0)[1] == 5
     short = np.zeros(T, bool)
-    short[8:] = True
+    short[6:] = True  # rests 0.4 s: no time to reach
     assert reach_in(rm, short, 0.05, 15.0)[1] == 0
     # the reach goes to the arm's pose at the arrival, whatever the arm did before it (run again
     # after the grasp lock, it ends on the grip): speeds rise and fall once, no second push
