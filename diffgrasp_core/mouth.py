@@ -28,15 +28,12 @@ def mouth_weights(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torc
     from scipy.ndimage import gaussian_filter1d
 
     from .metrics import _runs
-    from .naturalness import MOUTH_BAND_M, MOUTH_NEAR_M, away_from_ears, global_rotations
+    from .naturalness import MOUTH_BAND_M, MOUTH_NEAR_M, away_from_ears
 
     dt = body.v_template.dtype
     with torch.no_grad():
-        mouth, _ = _mouth_and_chest(body, betas, rotmats.to(dt), transl.to(dt))
-        b = torch.as_tensor(betas).reshape(1, -1).to(dt)
-        jts, _ = body.forward_kinematics(rotmats[:, :22].to(dt), body.rest_joints(b)[0, None, :22].expand(len(rotmats), -1, -1))
-    jts = jts.double().numpy() + transl.double().numpy()[:, None]
-    glob = global_rotations(rotmats[:, :J["head"] + 1].double().numpy())
+        m, jts, A = _posed_head(body, betas, rotmats.to(dt), transl.to(dt))
+    mouth, jts, glob = m.double().numpy(), jts.double().numpy(), A[..., :3, :3].double().numpy()
     d = np.linalg.norm(np.asarray(centre) - mouth, axis=-1)
     level = np.clip((MOUTH_BAND_M - np.abs(np.asarray(centre)[:, 2] - mouth[:, 2])) / (0.5 * MOUTH_BAND_M), 0, 1)
     w = np.clip((MOUTH_NEAR_M - d) / MOUTH_RAMP_M, 0, 1) * level * away_from_ears(centre, jts, glob)
@@ -58,6 +55,13 @@ def _mouth_and_chest(body, betas, rotmats, transl):
 
 
 def _mouth_torch(body, betas, rotmats, transl):
+    mouth, joints, _ = _posed_head(body, betas, rotmats, transl)
+    return mouth, joints[:, J["spine3"]]
+
+
+def _posed_head(body, betas, rotmats, transl):
+    """One forward kinematics of the body joints -> (the lips (T, 3), world joints (T, 22, 3), world
+    transforms (T, 22, 4, 4)), differentiable."""
     from .naturalness import MOUTH_OFFSET
 
     b = torch.as_tensor(betas).reshape(1, -1).to(rotmats.dtype)
@@ -66,9 +70,8 @@ def _mouth_torch(body, betas, rotmats, transl):
     joints, A = body.forward_kinematics(rotmats[:, :n], rest[None, :n].expand(len(rotmats), -1, -1))
     eyes = rest[[J["left_eye_smplhf"], J["right_eye_smplhf"]]].mean(0)
     off = eyes - rest[J["head"]] + torch.as_tensor(MOUTH_OFFSET, dtype=rotmats.dtype)
-    tr = torch.as_tensor(transl).to(rotmats.dtype)[:, None]
-    mouth = joints[:, J["head"]] + tr[:, 0] + A[:, J["head"], :3, :3] @ off
-    return mouth, joints[:, J["spine3"]] + tr[:, 0]
+    joints = joints + torch.as_tensor(transl).to(rotmats.dtype)[:, None]
+    return joints[:, J["head"]] + A[:, J["head"], :3, :3] @ off, joints, A
 
 
 def to_mouth(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
@@ -79,8 +82,9 @@ def to_mouth(body, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Ten
     its anatomical range) as little and as smoothly as brings the lips to ``LIP_GAP_M`` from the
     object's rim (``rim``, object-frame points, e.g. ``naturalness.rim_points``; without it its nearest
     surface, by the SDF), never into it, the neck and head first (a spine joint's bend costs
-    ``MOUTH_SPINE_COST`` times more). Run before the grasp lock's arm solve, so the held hands still
-    reach their grasps. Returns (rotmats, frames changed); nothing changes elsewhere."""
+    ``MOUTH_SPINE_COST`` times more). Run on the locked motion; the lock then solves the arms again
+    from the bent trunk (``grasp_lock.lock_result``). Returns (rotmats, frames changed); nothing
+    changes elsewhere."""
     w = mouth_weights(body, betas, rotmats, transl, centre, fps)
     if not (w > 0).any():
         return rotmats, 0
