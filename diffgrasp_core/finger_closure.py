@@ -13,6 +13,13 @@ kept; the lock carries that wrist and those fingers (the arm follows by its IK).
 
 While the object rests on a surface (a table) in a segment, the surface is an obstacle: fingers
 stop on it instead of passing through, and hands that go through it are not chosen.
+
+A grip, kept or found, whose wrist would leave its anatomical range over much of the segment (the
+arm solved onto it as the lock solves it, the elbow swung as ``grasp_lock.swivel_arms`` may:
+``grasp_lock._wrist_cost``) is exchanged for another that holds with the wrist nearer its range
+(``HandCloser.within_range``): pinches near the hand ranked by both. A person turns the hand round the object to hold it
+comfortably; the network often holds a thing it turns with the wrist twisted past what a forearm
+allows.
 """
 from __future__ import annotations
 
@@ -147,6 +154,36 @@ class HandCloser:
         moved = not (np.allclose(R, R0) and np.allclose(t, t0))
         return Closure(R, t, fingers, ok, moved, tried)
 
+    def within_range(self, h: int, rel_rot: np.ndarray, rel_pos: np.ndarray, wrist, obstacle=None,
+                     other: np.ndarray | None = None) -> Closure | None:
+        """A holding grip for hand h whose wrist stays nearer its range than the one at (rel_rot,
+        rel_pos) over the segment (``wrist``: (rotation, position) -> degrees beyond the range per
+        frame): pinches near the hand ranked by nearness and range (the hand turned round the
+        object), the best by ``wrist_score`` plus nearness if its ``wrist_score`` is lower by
+        ``WRIST_GAIN``, else None. (The generator's grasps approached from round the object were
+        tried too: on held-out clips they bent no wrist less than the pinches and broke
+        two-handed holds.)"""
+        R0 = np.asarray(rel_rot, np.float64)
+        t0 = np.asarray(rel_pos, np.float64)
+        before = wrist_score(wrist, R0[None], t0[None])[0]
+        best, tried = None, 0
+
+        def consider(grips):
+            nonlocal best, tried
+            for R, t, fingers in grips:
+                tried += 1
+                score = wrist_score(wrist, R[None], t[None])[0]
+                if score > before - WRIST_GAIN or not self._holds(h, self._points(h, R, t, fingers), other)[0]:
+                    continue
+                cost = score + _rot_angle(R.T @ R0) + float(np.linalg.norm(t - t0)) / 0.05
+                if best is None or cost < best[0]:
+                    best = (cost, R, t, fingers, (wrist(R, t) > 0).mean())
+
+        consider(self._pinch_grasps(h, R0, t0, obstacle, other, max_close=WRIST_CLOSE, wrist=wrist))
+        if best is None:
+            return None
+        return Closure(best[1], best[2], best[3], True, True, tried)
+
     def pair_holds(self, anchors, obstacle=None) -> bool:
         """Do the two hands (anchors [(rel_rot, rel_pos, fingers (15, 3, 3))] left, right) hold the
         object together, neither sinking deeper than 3 mm into it or the resting surface?"""
@@ -208,12 +245,13 @@ class HandCloser:
         return _to_obj(self.hands[h].local_aa(aa[None]), R, t)[0].numpy()
 
     def _pinch_grasps(self, h: int, R0: np.ndarray, t0: np.ndarray, obstacle, other, radius: float = 0.11,
-                      max_close: int = 6):
+                      max_close: int = 6, wrist=None):
         """Holding (R, t, fingers) pinches near the network's hand: pairs of surface points with
         opposing normals (thumb on one, index and middle on the other) within reach of its palm,
         the hand rotated onto each pair's axis (rolled so its palm faces the way the network's
         does), those that sink into the object or the resting surface dropped, the nearest to the
-        network's wrist closed first; yields those that hold."""
+        network's wrist closed first (``wrist``: also the least beyond the wrist's range, see
+        ``wrist_score``); yields those that hold."""
         hand = self.hands[h]
         lab = self.labels[h]
         palm = R0 @ hand.palm_centre + t0
@@ -263,6 +301,11 @@ class HandCloser:
                         cands.append((cost, R, t, shape, loc, thumb, index))
         if not cands:
             return
+        if wrist is not None:  # ranked with the wrist's range: the 400 nearest, then by both
+            cands.sort(key=lambda c: c[0])
+            cands = cands[:400]
+            ws = wrist_score(wrist, np.stack([c[1] for c in cands]), np.stack([c[2] for c in cands]))
+            cands = [(c[0] + w, *c[1:]) for c, w in zip(cands, ws)]
         cands.sort(key=lambda c: c[0])
         cands = cands[:1500]
         # the open pinch must not sink into the object or the surface (batched, every 3rd vertex)
@@ -377,6 +420,22 @@ PINCH_SHAPES = [np.array([f, 0.8 * f, 0.5 * f] * 2 + ([0.84, 1.08, 0.6] if f >= 
                 for f, thumb in ((0.9, 0.0), (0.6, 0.0), (0.3, 0.0), (0.1, -0.3), (0.0, -0.5), (0.2, -0.8), (0.3, -1.0))]
 
 
+WRIST_OK_PCT = 10.0  # % of a segment's frames a kept grip's wrist may be beyond its range before others are sought
+WRIST_GAIN = 0.25  # a grip found instead has a ``wrist_score`` lower by at least this
+WRIST_SCALE_DEG = 10.0  # degrees beyond the range (mean over the frames) that weigh as 1 rad of turn from the network's
+WRIST_CLOSE = 4  # pinches closed (the best first) in the search for one nearer the wrist's range
+
+
+def wrist_score(wrist, Rs: np.ndarray, ts: np.ndarray, frames: int = 12) -> np.ndarray:
+    """(C,) cost of C candidate wrist poses (C, 3, 3), (C, 3) (``wrist``: ``grasp_lock._wrist_cost``):
+    the share of the segment's frames (``frames`` of them, evenly spread) a wrist held so is beyond
+    its range, plus its mean excess over ``WRIST_SCALE_DEG``."""
+    n = wrist.frames
+    pick = np.unique(np.linspace(0, n - 1, min(n, frames)).round().astype(int))
+    ex = np.concatenate([wrist(Rs[i:i + 250], ts[i:i + 250], pick) for i in range(0, len(Rs), 250)])
+    return (ex > 0).mean(1) + ex.mean(1) / WRIST_SCALE_DEG
+
+
 def _align(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The smallest rotation taking unit vector a onto unit vector b."""
     v = np.cross(a, b)
@@ -432,9 +491,28 @@ def plan_closer(scene, search: bool = True):
     t = scene.obj_transl.double().numpy()
     moving = moving_frames(R, t)
     planes = resting_planes(R, t, np.asarray(scene.geom.surface_points, np.float64))
-    stats = {"segments": 0, "held": 0, "moved": 0, "tried": 0, "pairs": 0}
+    stats = {"segments": 0, "held": 0, "moved": 0, "tried": 0, "pairs": 0, "range_tried": 0, "range": 0}
 
-    def close(h, a, z, k, rel_rot, rel_pos, fingers, other):
+    def close(h, a, z, k, rel_rot, rel_pos, fingers, other, wrist=None):
+        got = _close(h, a, z, rel_rot, rel_pos, fingers, other)
+        if wrist is None or got is None:
+            return got
+        if isinstance(got, str) or isinstance(got[0], str):  # "keep" / ("span", f, g): the network's hand
+            R1, t1, span = rel_rot, rel_pos, (None if isinstance(got, str) else got)
+        else:  # a new hand, (rot, pos, fingers[, ("span", f, g)])
+            R1, t1, span = got[0], got[1], (got[3] if len(got) == 4 else None)
+        if (wrist(R1, t1) > 0).mean() * 100 <= WRIST_OK_PCT:
+            return got
+        # a grip whose wrist leaves its range: another that holds with the wrist nearer its range
+        obstacle = None if span is not None else surface_obstacle(R, t, planes, np.arange(a, z + 1))
+        c = closer.within_range(h, R1, t1, wrist, obstacle=obstacle, other=other)
+        stats["range_tried"] += 1
+        if c is None:
+            return got
+        stats["range"] += 1
+        return (c.rel_rot, c.rel_pos, c.fingers) + ((span,) if span is not None else ())
+
+    def _close(h, a, z, rel_rot, rel_pos, fingers, other):
         obstacle = surface_obstacle(R, t, planes, np.arange(a, z + 1))
         stats["segments"] += 1
         if closer.holds_as_is(h, rel_rot, rel_pos, fingers, obstacle, other):

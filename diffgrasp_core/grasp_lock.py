@@ -241,23 +241,25 @@ def _open_fingers(rotmats: torch.Tensor, opening: np.ndarray | None) -> torch.Te
 def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: torch.Tensor, obj_rot: torch.Tensor,
          obj_transl: torch.Tensor, sdf, contact_ids: dict, on_m: float = 0.01, gap: int = 2, min_len: int = 3,
          ramp: int = 4, depen: bool = True, settle_gap: float | None = 0.001, support: int = 15,
-         close=None, shape_frames: int = 5, not_before: int = 0) -> LockPlan:
+         close=None, shape_frames: int = 5, not_before: int = 0, arms: torch.Tensor | None = None) -> LockPlan:
     """The lock plan of one motion: rotmats (T, 55, 3, 3), transl (T, 3), the object's poses
     (T, 3, 3), (T, 3) and SDF grid (object frame); ``contact_ids`` {hand: vertex ids v_s}.
     ``depen``: an anchor hand that still sinks into the object is moved out (``depenetrate``);
     ``settle_gap``: one that hovers (nearest vertex farther than that) is moved onto the surface
     (``settle``; None: left hovering); ``support``: frames (at most, from each end) a hold is
     extended over where the object moves with no hand on it (``extend_to_support``; 0: not).
-    ``close(h, first, last, anchor, rel_rot, rel_pos, fingers, other)``
+    ``close(h, first, last, anchor, rel_rot, rel_pos, fingers, other, wrist=)``
     (``finger_closure.plan_closer``) replaces each segment's anchor hand (fingers (15, 3, 3)) by a
     closed, holding one, (rel_rot, rel_pos, fingers), keeps it ("keep": it holds; ("span", f, g): it
     holds, but only frames f..g are held, e.g. those where the object is off the table the hand
     would go through; (rel_rot, rel_pos, fingers, ("span", f, g)): a new hand held in f..g only),
     or finds none that holds (None: the anchor is then the one chosen without preferring holding
-    frames); ``other`` is the other
+    frames); ``wrist(rel_rot, rel_pos)`` gives the degrees per frame of the segment by which a wrist
+    held there would be beyond its range (``_wrist_cost``); ``other`` is the other
     hand's object-frame vertices at the anchor frame where it is on the object all along, else None.
     ``not_before``: no hand is held before this frame (the hands reach from a stance until then:
-    ``posture.reach_in``; the ramp onto the grip ends there)."""
+    ``posture.reach_in``; the ramp onto the grip ends there). ``arms``: the rotmats the lock will
+    solve the arms from (e.g. the trunk set upright), for ``wrist`` (default ``rotmats``)."""
     T = rotmats.shape[0]
     b = betas.reshape(1, -1).float()
     hand_sets = {0: body.vertex_set("left_hand"), 1: body.vertex_set("right_hand")}
@@ -294,6 +296,20 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
                         dh = exact_near(dh, lh, close.geom)
                     holding[s:e, h] = hand_holds_alone(h, lh, dh, labels, Rt[s:e].double().numpy(), nf)
             outs[h] = BodyOutput(joints=torch.cat(joints), vertices=None, transforms=torch.cat(transforms))
+
+        arm_outs = outs
+        if close is not None and arms is not None:  # the body the arms are solved from, for the wrist's range
+            arm_outs = {}
+            for h in (0, 1):
+                js, ts_ = [], []
+                for s in range(0, T, PLAN_CHUNK):
+                    o = body(arms[s:s + PLAN_CHUNK].float(), b, transl[s:s + PLAN_CHUNK].float(), vertices=hand_sets[h][:1])
+                    js.append(o.joints)
+                    ts_.append(o.transforms)
+                arm_outs[h] = BodyOutput(joints=torch.cat(js), vertices=None, transforms=torch.cat(ts_))
+            arm_rm = arms
+        else:
+            arm_rm = rotmats
 
         def hand_at(h: int, k: int) -> torch.Tensor:  # hand h's vertices (object frame) at frame k
             v = body(rotmats[k:k + 1].float(), b, transl[k:k + 1].float(), vertices=hand_sets[h]).vertices[0]
@@ -365,7 +381,9 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
                     # the other hand counts only where it holds all along (not in a hand-over)
                     both = near[k, o] and near[a:z + 1, o].mean() > 0.9
                     other = hand_at(o, k).double().numpy() if both else None
-                    got = close(h, a, z, k, st[h]["rot"][s_i], st[h]["pos"][s_i], st[h]["fing"][s_i], other)
+                    got = close(h, a, z, k, st[h]["rot"][s_i], st[h]["pos"][s_i], st[h]["fing"][s_i], other,
+                                wrist=_wrist_cost(arm_outs[h], arm_rm, Rt, tt, h, a, z,
+                                                  rest[CHAINS[h][3]] - rest[CHAINS[h][2]]))
                     if got is None and (a, z) in st[h]["plain"]:  # nothing holds there: the anchor the lock takes without closing
                         k0, sh0 = st[h]["plain"][(a, z)]
                         st[h]["rot"][s_i], st[h]["pos"][s_i], st[h]["fing"][s_i] = (st[h]["rr"][k0], st[h]["rp"][k0] + sh0,
@@ -450,6 +468,76 @@ def _close_pairs(close, segs: dict, st: dict) -> set:
             done |= {(0, i0), (1, i1)}
             break
     return done
+
+
+WRIST_SWINGS_DEG = (-45.0, -30.0, -15.0, 0.0, 15.0, 30.0, 45.0)  # elbow swings ``_wrist_cost`` allows (as ``swivel_arms``)
+WRIST_TURNS_DEG = (-60.0, -30.0, 0.0, 30.0, 60.0)  # forearm turns it allows (as ``pronate_forearms``)
+
+
+def _wrist_cost(out, rotmats: torch.Tensor, R: torch.Tensor, t: torch.Tensor, h: int, a: int, z: int,
+                bone: torch.Tensor):
+    """(rel_rot (..., 3, 3), rel_pos (..., 3)[, frames]) (a wrist pose in the object frame held over
+    frames a..z; ``frames`` indices into them, default all) -> (..., frames) degrees by which hand
+    h's wrist and forearm would be beyond their range (``body.joint_range``), frame by frame: the
+    motion's arm solved onto that wrist as the lock's IK solves it (``_apply``), then the elbow
+    swung about the shoulder-wrist line (``swivel_arms``) and the forearm turned about its bone
+    (``pronate_forearms``: ``bone``, its direction in the elbow's frame) as those steps would, where
+    that brings the wrist nearer its range. ``cost.frames``: the segment's length."""
+    from .body.joint_range import excess, forearm_angles, joint_excess
+
+    dt = torch.float64
+    c, s, e, w = CHAINS[h]
+    Gs, Ge = out.transforms[a:z + 1, s, :3, :3].to(dt), out.transforms[a:z + 1, e, :3, :3].to(dt)
+    Ps, Pe, Pw = (out.joints[a:z + 1, j].to(dt) for j in (s, e, w))
+    Ro, to = R[a:z + 1].to(dt), t[a:z + 1].to(dt)
+    side = "left" if h == 0 else "right"
+    v, u = Ps - Pe, Pw - Pe
+    la, lb = v.norm(dim=-1), u.norm(dim=-1)
+    n = torch.cross(v, u, dim=-1)
+    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    cos0 = ((v * u).sum(-1) / (la * lb)).clamp(-1, 1)
+    psi = torch.deg2rad(torch.as_tensor(WRIST_SWINGS_DEG, dtype=dt))
+    u_b = (bone / bone.norm().clamp_min(1e-9)).to(dt)
+    turns = [(float(d), axis_angle_to_matrix(u_b * np.radians(d)).numpy()) for d in WRIST_TURNS_DEG]
+
+    def cost(rel_rot, rel_pos, frames=None) -> np.ndarray:  # frames: indices into the segment (default all)
+        sel = slice(None) if frames is None else torch.as_tensor(np.asarray(frames))
+        Ro_, to_, Ps_, Pe_, Gs_, Ge_ = Ro[sel], to[sel], Ps[sel], Pe[sel], Gs[sel], Ge[sel]
+        la_, lb_, n_, cos0_, u_ = la[sel], lb[sel], n[sel], cos0[sel], u[sel]
+        rel = torch.as_tensor(np.asarray(rel_rot), dtype=dt)
+        pos = torch.as_tensor(np.asarray(rel_pos), dtype=dt)
+        lead = rel.shape[:-2]
+        rel, pos = rel.reshape(-1, 1, 3, 3), pos.reshape(-1, 1, 3)  # (C, 1, ...)
+        G_h = Ro_ @ rel  # (C, n, 3, 3) the hand held so
+        P_t = torch.einsum("tij,ctj->cti", Ro_, pos) + to_
+        dist = (P_t - Ps_).norm(dim=-1).clamp(min=(la_ - lb_).abs() + 1e-5, max=(la_ + lb_) * (1 - 1e-5))
+        cos1 = ((la_ ** 2 + lb_ ** 2 - dist ** 2) / (2 * la_ * lb_)).clamp(-1, 1)
+        Rb = axis_angle_to_matrix(n_ * (torch.acos(cos1) - torch.acos(cos0_))[..., None])  # 1. the elbow bends
+        Pw1 = Pe_ + torch.einsum("ctij,tj->cti", Rb, u_)
+        Rs = rot_between((Pw1 - Ps_).reshape(-1, 3), (P_t - Ps_).reshape(-1, 3)).reshape(Rb.shape)  # 2. the shoulder
+        Ge2 = Rs @ Rb @ Ge_
+        Re2 = (Gs_.transpose(-1, -2) @ Rb @ Ge_).numpy()  # the elbow's local rotation (a swing keeps it)
+        axis = (P_t - Ps_) / (P_t - Ps_).norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        Pe2 = Ps_ + torch.einsum("ctij,tj->cti", Rs, Pe_ - Ps_)  # the elbow after the IK
+        best, best_cost = None, None
+        elbow = {d: joint_excess(f"{side}_elbow", Re2 @ Rt) for d, Rt in turns}  # the elbow within its own range
+        for p in psi:  # 3. the elbow swung about the shoulder-wrist line, scored as swivel_arms scores it
+            Rk = axis_angle_to_matrix(axis * p)
+            Wl = ((Rk @ Ge2).transpose(-1, -2) @ G_h).numpy()
+            lift = ((Ps_ + torch.einsum("ctij,ctj->cti", Rk, Pe2 - Ps_))[..., 2] - Pe2[..., 2]).clamp_min(0).numpy()
+            swing = SWIVEL_COST_DEG * abs(float(np.degrees(p))) + RAISE_COST_DEG * lift
+            for d, Rt in turns:  # 4. the forearm turned about its bone
+                ex = excess(forearm_angles(Rt.T @ Wl, Re2 @ Rt, side))
+                c_ = ex + swing + elbow[d] + PRONATE_COST_DEG * abs(d)
+                if best is None:
+                    best, best_cost = ex, c_
+                else:
+                    take = c_ < best_cost
+                    best, best_cost = np.where(take, ex, best), np.where(take, c_, best_cost)
+        return best.reshape(lead + best.shape[-1:])
+
+    cost.frames = z - a + 1
+    return cost
 
 
 def _wrist_in_object(out, h: int, R: torch.Tensor, t: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -1010,13 +1098,16 @@ def lock_result(scene, res, cancel=None, settle_gap: float | None = 0.001, suppo
         closer = plan_closer(scene)
     for i in range(res.rotmats.shape[0]):
         check_cancel(cancel)
-        lp = plan(scene.body, scene.betas, res.rotmats[i], res.transl[i], scene.obj_rot, scene.obj_transl, scene.sdf,
-                  scene.hand_ids, settle_gap=settle_gap, support=support, close=closer,
-                  not_before=res.reached[i] if i < len(res.reached) else 0)
+        arms = None
         if upright:
             from .posture import upright as set_upright
 
-            res.rotmats[i], _ = set_upright(res.rotmats[i])
+            arms, _ = set_upright(res.rotmats[i])
+        lp = plan(scene.body, scene.betas, res.rotmats[i], res.transl[i], scene.obj_rot, scene.obj_transl, scene.sdf,
+                  scene.hand_ids, settle_gap=settle_gap, support=support, close=closer,
+                  not_before=res.reached[i] if i < len(res.reached) else 0, arms=arms)
+        if upright:
+            res.rotmats[i] = arms
         sampled = res.rotmats[i].clone()
         res.rotmats[i], _ = lock(scene.body, scene.betas, res.rotmats[i], res.transl[i], scene.obj_rot,
                                  scene.obj_transl, scene.sdf, lp, lean=lean, surface_points=scene.geom.surface_points,

@@ -372,11 +372,11 @@ def test_a_closer_may_keep_the_hand_and_narrow_the_held_frames(scene):
     body, rm, tr, R, t, sdf, ids = scene
     calls = []
 
-    def keep(h, a, z, k, rel_rot, rel_pos, fingers, other):
+    def keep(h, a, z, k, rel_rot, rel_pos, fingers, other, wrist=None):
         calls.append((h, a, z))
         return "keep"
 
-    def span(h, a, z, k, rel_rot, rel_pos, fingers, other):
+    def span(h, a, z, k, rel_rot, rel_pos, fingers, other, wrist=None):
         return ("span", 12, 16)
 
     base = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t, sdf, ids, support=0)
@@ -388,7 +388,7 @@ def test_a_closer_may_keep_the_hand_and_narrow_the_held_frames(scene):
     assert (w[12:17] == 1).all() and w[7] == 0 and (0 < w[8:12]).all() and (w[8:12] < 1).all()  # a 4-frame ramp
     assert (0 < w[17:21]).all() and (w[17:21] < 1).all() and w[21] == 0
 
-    def moved(h, a, z, k, rel_rot, rel_pos, fingers, other):  # a new hand: 1 cm up, fingers as they were
+    def moved(h, a, z, k, rel_rot, rel_pos, fingers, other, wrist=None):  # a new hand: 1 cm up, fingers as they were
         return rel_rot, rel_pos + np.array([0.0, 0.0, 0.01]), fingers
 
     up = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t, sdf, ids, support=0, close=moved)

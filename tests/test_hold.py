@@ -380,3 +380,88 @@ def test_the_opposed_thumb_spreads_in_the_palm_plane_mirrored_for_the_left_hand(
         assert hand.flex_aa(torch.zeros(15)).shape == (15, 3) and THUMB1 == 12
     mirrored = moves["left"] * np.array([-1.0, 1.0, 1.0])
     assert np.linalg.norm(mirrored - moves["right"]) < 0.2 * np.linalg.norm(moves["right"])
+
+
+def test_wrist_cost_reads_the_arm_solved_onto_a_held_wrist(body):
+    """``grasp_lock._wrist_cost``: a wrist held where and as the arm already has it is within range;
+    the same hand turned 170 degrees about the forearm is beyond it in every frame (on this straight
+    arm a swing of up to 45 degrees takes up part of the twist, not all)."""
+    from diffgrasp_core.grasp_lock import CHAINS, _wrist_cost
+
+    T = 6
+    rm = torch.eye(3).repeat(T, 55, 1, 1)
+    rm[:, CHAINS[1][1]] = torch.as_tensor(np.array([[0.0, 1, 0], [-1, 0, 0], [0, 0, 1]]))  # right arm down
+    tr = torch.zeros(T, 3)
+    with torch.no_grad():
+        out = body(rm, torch.zeros(1, 10), tr)
+    R, t = torch.eye(3).repeat(T, 1, 1), torch.zeros(T, 3)
+    rest = body.rest_joints(torch.zeros(1, 10))[0]
+    cost = _wrist_cost(out, rm, R, t, 1, 0, T - 1, rest[CHAINS[1][3]] - rest[CHAINS[1][2]])
+    w = CHAINS[1][3]
+    G = out.transforms[0, w, :3, :3].double().numpy()
+    P = out.joints[0, w].double().numpy()
+    assert cost.frames == T
+    assert np.allclose(cost(G, P), 0.0)
+    fore = out.joints[0, w] - out.joints[0, CHAINS[1][2]]
+    axis = (fore / fore.norm()).double().numpy()
+    from scipy.spatial.transform import Rotation
+
+    Rt = Rotation.from_rotvec(axis * np.radians(170)).as_matrix() @ G
+    ex = cost(Rt, P)
+    assert ex.shape == (T,) and (ex > 20).all()
+    both = cost(np.stack([G, Rt]), np.stack([P, P]), [0, 3])  # batched, on chosen frames
+    assert both.shape == (2, 2) and np.allclose(both[0], 0) and np.allclose(both[1], ex[[0, 3]])
+
+
+def test_a_grip_beyond_the_wrists_range_is_replaced_by_one_that_holds_within_it(body):
+    """``HandCloser.within_range``: given a holding grip of a cylinder whose wrist (by the given
+    cost) is beyond its range, another grip is found that holds and whose wrist score is lower by
+    at least ``WRIST_GAIN``; where every grip is as good, none is."""
+    import trimesh
+
+    from diffgrasp_core.data.hand import _to_obj, rest_frame
+    from diffgrasp_core.finger_closure import WRIST_GAIN, HandCloser, _rot_angle, wrist_score
+    from diffgrasp_core.rotations import matrix_to_axis_angle
+
+    m = trimesh.creation.cylinder(radius=0.03, height=0.18, sections=40)
+    m.apply_translation([0, 0, -m.bounds[0][2]])
+    g = _obj(m, "cylinder")
+    closer = HandCloser(body, np.zeros(10), g.sdf_grid(64), g)
+    f, n = np.array([1.0, 0, 0]), np.array([0, 1.0, 0])
+    R0 = np.stack([f, n, np.cross(f, n)], 1) @ rest_frame("right").T
+    with torch.no_grad():
+        c0 = closer.close(1, R0, np.array([-0.12, -0.03, 0.09]))
+    assert c0.holds
+    # a wrist "in range" only with the fingers pointing along -y (a grip from the other side, 90 degrees round)
+    want = np.array([0.0, -1.0, 0.0])
+
+    def wrist(R, t, frames=None):
+        R = np.asarray(R)
+        fingers = R @ rest_frame("right")[:, 0]
+        ang = np.degrees(np.arccos(np.clip(fingers @ want, -1, 1)))
+        k = 8 if frames is None else len(frames)
+        return np.repeat(np.maximum(ang - 40.0, 0.0)[..., None], k, -1)
+
+    wrist.frames = 8
+    with torch.no_grad():
+        c = closer.within_range(1, c0.rel_rot, c0.rel_pos, wrist)
+    assert c is not None and c.holds
+    s0 = wrist_score(wrist, c0.rel_rot[None], c0.rel_pos[None])[0]
+    s1 = wrist_score(wrist, c.rel_rot[None], c.rel_pos[None])[0]
+    assert s1 <= s0 - WRIST_GAIN and _rot_angle(c.rel_rot.T @ c0.rel_rot) > 0.3
+    aa = matrix_to_axis_angle(torch.as_tensor(c.fingers)).float()
+    pts = _to_obj(closer.hands[1].local_aa(aa[None]), c.rel_rot, c.rel_pos)[0].numpy()
+    assert _held(body, g, "right", pts)["held"][0] and g.exact_sdf(pts).min() > -0.003
+
+    def flat(R, t, frames=None):  # every grip equally far beyond: nothing to gain
+        k = 8 if frames is None else len(frames)
+        return np.full(np.shape(R)[:-2] + (k,), 30.0)
+
+    flat.frames = 8
+    found = [(c.rel_rot, c.rel_pos, c.fingers), (c0.rel_rot, c0.rel_pos, c0.fingers)]
+    closer._pinch_grasps = lambda *a, **k: iter(found)  # the two grips found above, and nothing else
+    closer._generator_grasps = lambda *a, **k: iter(())
+    with torch.no_grad():
+        assert closer.within_range(1, c0.rel_rot, c0.rel_pos, flat) is None
+        again = closer.within_range(1, c0.rel_rot, c0.rel_pos, wrist)
+    assert again is not None and np.allclose(again.rel_rot, c.rel_rot)
