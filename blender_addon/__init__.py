@@ -124,6 +124,9 @@ TIPS = {  # tooltips shared by the panel's settings and the operator's propertie
             "on after each Generate so that each click gives a new variation",
     "candidates": "Generate several and keep the most plausible (4: fewer dropped grasps, less penetration and "
                   "sliding, about 3x the time)",
+    "max_minutes": "The longest motion generated without asking, in minutes: a longer one is refused with an "
+                   "estimate of the time it would take (about a minute of computing per minute of motion); raise "
+                   "this to generate it anyway",
     "replace": "Remove the characters generated earlier for this object once the new one is built (off: the new one "
                "is added beside them)",
 }
@@ -157,6 +160,8 @@ class DiffGraspSettings(bpy.types.PropertyGroup):
                            description="Keep this seed for every Generate (to repeat a result, or change one setting "
                                        "and compare); off: each Generate uses the seed shown, then moves it on")
     candidates: IntProperty(name="Candidates", default=1, min=1, max=16, description=TIPS["candidates"])
+    max_minutes: FloatProperty(name="Longest motion (min)", default=15.0, min=0.5, max=600.0, precision=1,
+                               description=TIPS["max_minutes"])
     replace: BoolProperty(name="Replace previous", default=False, description=TIPS["replace"])
     last_metrics: StringProperty(default="")
     last_seed: IntProperty(default=-1)  # the seed of the last result (-1: none yet)
@@ -220,7 +225,7 @@ def generate_blocker(context) -> str | None:
 
 def _settings_dict(op) -> dict:
     keys = ("frame_start", "frame_end", "body", "gender", "quality", "guide_gs", "guide_ho", "guide_feet", "lock_grasp",
-            "seed", "candidates", "replace", "hand")
+            "seed", "candidates", "replace", "hand", "max_minutes")
     d = {k: getattr(op, k) for k in keys}
     d["betas"] = tuple(op.betas)
     return d
@@ -270,6 +275,8 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
     seed: IntProperty(name="Seed", default=0, min=0, description="The random seed (the same seed and settings give "
                                                                  "the same motion)")
     candidates: IntProperty(name="Candidates", default=1, min=1, max=16, description=TIPS["candidates"])
+    max_minutes: FloatProperty(name="Longest motion (min)", default=15.0, min=0.5, max=600.0, precision=1,
+                               description=TIPS["max_minutes"])
     replace: BoolProperty(name="Replace previous", default=False, description=TIPS["replace"])
     model: StringProperty(name="Model folder", default="", description="Empty: the bundled model")
     export_path: StringProperty(name="Export .npz", default="", subtype="FILE_PATH",
@@ -410,7 +417,7 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
         else:
             self.frame_start, self.frame_end = s.frame_start, s.frame_end
         for k in ("body", "gender", "quality", "guide_gs", "guide_ho", "guide_feet", "lock_grasp", "seed", "candidates",
-                  "replace", "hand"):
+                  "replace", "hand", "max_minutes"):
             setattr(self, k, getattr(s, k))
         self.betas = s.betas
         self.start_empty = s.start_empty.name if s.start_empty else ""
@@ -864,6 +871,7 @@ class DIFFGRASP_PT_panel(bpy.types.Panel):
         row.prop(s, "seed")
         row.prop(s, "pin_seed", text="", icon="PINNED" if s.pin_seed else "UNPINNED")
         lay.prop(s, "candidates")
+        lay.prop(s, "max_minutes")
         lay.prop(s, "replace")
         lay.operator(DIFFGRASP_OT_generate_grasp.bl_idname, icon="HAND")
         reason = generate_blocker(context)

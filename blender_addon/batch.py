@@ -30,6 +30,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--frame-end", type=int, default=None, help="last frame (default: the object's animated range)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--candidates", type=int, default=1)
+    ap.add_argument("--max-minutes", type=float, default=15.0,
+                    help="the longest motion generated (longer: refused with a time estimate; default 15)")
     ap.add_argument("--quality", choices=["FAST", "PAPER"], default="FAST")
     ap.add_argument("--hand", type=str.upper, choices=["AUTO", "LEFT", "RIGHT"], default="AUTO",
                     help="the hand to grasp with (AUTO: the model chooses)")
@@ -119,7 +121,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         res = bpy.ops.diffgrasp.generate_grasp(
             object_name=args.object, seed=args.seed, **rng,
-            candidates=args.candidates, quality=args.quality, lock_grasp=not args.no_lock, hand=args.hand,
+            candidates=args.candidates, max_minutes=args.max_minutes, quality=args.quality, lock_grasp=not args.no_lock,
+            hand=args.hand,
             start_empty=args.start_empty, model=args.model, export_path=args.export_npz)
     except RuntimeError as e:  # the operator's ERROR report
         print(f"error: {str(e).strip().splitlines()[-1].removeprefix('Error: ')}", file=sys.stderr)

@@ -139,6 +139,7 @@ def make_request(c, track: dict, settings: dict):
         model=settings.get("model") or None, start=start,
         sampler="paper" if settings.get("quality") == "PAPER" else "fast",
         guidance=any(opts.values()), samples=int(settings.get("candidates", 1)), seed=int(settings.get("seed", 0)),
+        max_duration=60.0 * float(settings["max_minutes"]) if settings.get("max_minutes") else None,
         hand=str(settings.get("hand", "AUTO")).lower(),
         # the lock belongs to the fast sampler; "Paper" stays the authors' sampler (no lock)
         options={**opts, **({} if settings.get("quality") == "PAPER" else {"lock": bool(settings.get("lock_grasp", True))})})

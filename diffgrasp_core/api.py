@@ -366,14 +366,14 @@ def get_body(folder: str | None, gender: str) -> BodyModel:
     return _BODIES[key]
 
 
-def _object_geometry(req: GraspRequest) -> ObjectGeometry:
+def _object_geometry(req: GraspRequest, check=None) -> ObjectGeometry:
     try:
         if req.mesh is not None:
             g = req.mesh
         elif req.mesh_path is not None:
-            g = load_object(req.mesh_path)
+            g = load_object(req.mesh_path, check=check)
         elif req.vertices is not None and req.faces is not None:
-            g = object_from_arrays(req.vertices, req.faces, name=req.name)
+            g = object_from_arrays(req.vertices, req.faces, name=req.name, check=check)
         else:
             raise RequestError("no object mesh given (mesh, mesh_path or vertices + faces)")
     except GeometryError as e:
@@ -527,9 +527,10 @@ class Prepared:
     walk: object = None  # locomotion.CarrierPath where the body walks with the object, else None
 
 
-def prepare(req: GraspRequest) -> Prepared:
+def prepare(req: GraspRequest, cancel=None) -> Prepared:
     """Every check of the request that needs no model (RequestError, one line, on the first
-    problem), and what follows from it: tracks, geometry, shape, placement."""
+    problem), and what follows from it: tracks, geometry, shape, placement. ``cancel``: as
+    ``generate``'s (checked while a dense mesh is loaded and simplified)."""
     check_fields(req)
     sampler_config(req)  # option errors before any work
     hand = _hand(req.hand)
@@ -560,11 +561,12 @@ def prepare(req: GraspRequest) -> Prepared:
         est = duration * SECONDS_PER_CLIP_SECOND * req.samples / 60
         raise RequestError(f"the motion lasts {duration / 60:.1f} min, more than the limit of {limit / 60:g} min (it "
                            f"would take about {est:.0f} min on a 2-core CPU): split it, or raise the limit "
-                           "(max_duration / --max-duration, seconds)")
+                           "(Longest motion in the Blender panel; max_duration in seconds in Python, --max-duration "
+                           "in the CLI)")
     if len(frames) > MAX_FRAMES:
         raise RequestError(f"the motion has {len(frames):,} frames, more than {MAX_FRAMES:,}: give it at a lower rate "
                            f"({req.fps:g} fps now; the network runs at 15 Hz), or split the clip")
-    g, R, t, origin_shift = _recentred(_object_geometry(req), R, t)
+    g, R, t, origin_shift = _recentred(_object_geometry(req, check=lambda: check_cancel(cancel)), R, t)
     if not _moving_mask(R, t).any():
         raise RequestError("the object never moves in this clip: there is nothing to grasp "
                            "(animate it, e.g. lift it, over the frame range)")
@@ -645,7 +647,7 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
             progress(float(frac), stage)
 
     report(0.0, "preparing")
-    p = prepare(req)
+    p = prepare(req, cancel=cancel)
     frames, R, t, times, t15, R15, tr15 = p.frames, p.R, p.t, p.times, p.t15, p.R15, p.tr15
     g, origin_shift, betas, gender, hand = p.geom, p.origin_shift, p.betas, p.gender, p.hand
     x, y, heading = p.placement

@@ -179,8 +179,10 @@ def cached_sdf(geom: "ObjectGeometry", resolution: int = 64, cache_dir: str | Pa
     return grid
 
 
-def object_from_arrays(vertices, faces, name: str = "object", n_surface: int = 4000, seed: int = 0) -> ObjectGeometry:
-    """Build an ObjectGeometry from arrays (metres, object frame)."""
+def object_from_arrays(vertices, faces, name: str = "object", n_surface: int = 4000, seed: int = 0,
+                       check=None) -> ObjectGeometry:
+    """Build an ObjectGeometry from arrays (metres, object frame). ``check()``: called between
+    the steps of a long build (it may raise to stop it: a cancelled request)."""
     import trimesh
 
     v = np.asarray(vertices, dtype=np.float64)
@@ -199,7 +201,9 @@ def object_from_arrays(vertices, faces, name: str = "object", n_surface: int = 4
     simplified_from = 0
     if len(f) > MAX_FACES:
         simplified_from = len(f)
-        v, f = simplify(v, f, MAX_FACES)
+        v, f = simplify(v, f, MAX_FACES, check=check)
+    if check is not None:
+        check()
     mesh = trimesh.Trimesh(v, f, process=False)
     area = float(mesh.area)
     if area <= 1e-10:
@@ -216,15 +220,17 @@ def object_from_arrays(vertices, faces, name: str = "object", n_surface: int = 4
                           centroid=centroid, simplified_from=simplified_from)
 
 
-def simplify(v: np.ndarray, f: np.ndarray, max_faces: int) -> tuple[np.ndarray, np.ndarray]:
+def simplify(v: np.ndarray, f: np.ndarray, max_faces: int, check=None) -> tuple[np.ndarray, np.ndarray]:
     """A mesh with at most ``max_faces`` triangles by vertex clustering: vertices merged per cell
     of a regular grid (the cell grown until the faces fit), each cluster at its mean, triangles
     that collapse dropped. Keeps the shape to about a cell (a 10 cm object with a million
-    triangles: cells under a millimetre)."""
+    triangles: cells under a millimetre). ``check()`` is called before each try of a cell size."""
     lo = v.min(0)
     ext = float(np.ptp(v, axis=0).max())
     cells = 512
     while True:
+        if check is not None:
+            check()
         cell = ext / cells
         q = np.floor((v - lo) / cell).astype(np.int64)
         key = (q[:, 0] * (cells + 1) + q[:, 1]) * (cells + 1) + q[:, 2]
@@ -245,9 +251,10 @@ def simplify(v: np.ndarray, f: np.ndarray, max_faces: int) -> tuple[np.ndarray, 
     return v2[used], remap[f2]
 
 
-def load_object(path: str | Path, name: str | None = None, scale: float = 1.0, n_surface: int = 4000) -> ObjectGeometry:
+def load_object(path: str | Path, name: str | None = None, scale: float = 1.0, n_surface: int = 4000,
+                check=None) -> ObjectGeometry:
     """Load a mesh file trimesh reads (obj, ply, stl, glb, off), in metres (times ``scale``).
-    Multi-part scenes are merged into one rigid object."""
+    Multi-part scenes are merged into one rigid object. ``check``: as ``object_from_arrays``."""
     import trimesh
 
     from .files import input_problem
@@ -264,7 +271,10 @@ def load_object(path: str | Path, name: str | None = None, scale: float = 1.0, n
         raise GeometryError(f"{p}: could not be read as a mesh ({type(e).__name__}: {e})") from e
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise GeometryError(f"{p}: holds no triangles (a point cloud or an empty scene?)")
-    return object_from_arrays(np.asarray(loaded.vertices) * scale, loaded.faces, name or p.stem, n_surface=n_surface)
+    if check is not None:
+        check()
+    return object_from_arrays(np.asarray(loaded.vertices) * scale, loaded.faces, name or p.stem, n_surface=n_surface,
+                              check=check)
 
 
 # --- Basis Point Set ---

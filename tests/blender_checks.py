@@ -218,6 +218,11 @@ R["paper_options"] = sorted(req.options)
 req = sys.modules[MOD + ".core_bridge"].make_request(core, scene_io.read_object(bpy.context, ob, -20, 40),
                                                      {"quality": "FAST", "lock_grasp": True})
 R["fast_options"] = sorted(req.options)
+R["default_max_duration"] = req.max_duration  # the panel's "Longest motion" reaches the request
+req = sys.modules[MOD + ".core_bridge"].make_request(core, scene_io.read_object(bpy.context, ob, -20, 40),
+                                                     {"quality": "FAST", "max_minutes": 40.0})
+R["raised_max_duration"] = req.max_duration
+R["settings_max_minutes"] = bpy.context.scene.diffgrasp.max_minutes
 
 
 # 3c. the panel's button: Generate on the panel's settings (use_panel, the path invoke takes: invoke

@@ -124,6 +124,9 @@ def test_users_mode_negative_frames_and_paper_quality(checks):
     n = checks["runs"]["negative_range"]
     assert n["result"] == ["FINISHED"] and n["key_frames"] == list(range(-20, 41)), n.get("key_frames")
     assert "lock" not in checks["paper_options"] and "lock" in checks["fast_options"]
+    # the panel's "Longest motion" (minutes) is the request's limit (seconds)
+    assert checks["settings_max_minutes"] == 15.0 and checks["raised_max_duration"] == 2400.0
+    assert checks["default_max_duration"] is None
 
 
 @pytest.mark.parametrize("label,text", [

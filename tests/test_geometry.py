@@ -165,3 +165,13 @@ def test_a_dense_mesh_is_simplified_and_its_distance_field_leaves_other_threads_
     g2 = object_from_arrays(m.vertices * 1.01, m.faces)
     with pytest.raises(Cancelled):
         cached_sdf(g2, cache_dir=tmp_path, cancel=lambda: check_cancel(ev))
+    calls = []
+
+    def check():  # the simplification too stops when cancelled: here at its second check
+        calls.append(1)
+        if len(calls) >= 2:
+            check_cancel(ev)
+
+    with pytest.raises(Cancelled):
+        object_from_arrays(m.vertices, m.faces, check=check)
+    assert len(calls) == 2
