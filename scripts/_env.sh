@@ -22,3 +22,19 @@ if [ "$(cat "$STAMP" 2>/dev/null || true)" != "$WANT" ]; then
   .venv/bin/python -m pip install -q -e ".[$EXTRA]"
   echo "$WANT" > "$STAMP"
 fi
+# the add-on tests also run on Blender 4.2 LTS: bpy 4.2.0 in .venv-bpy42, which sees the packages of
+# .venv after its own (bpy 4.2 first); where it cannot be installed (offline), they run on bpy 5.0 only
+if [ "$EXTRA" = "dev" ] && [ ! -f .venv-bpy42/.diffgrasp-bpy42 ]; then
+  echo "[setup] installing Blender 4.2 LTS as a module (bpy 4.2.0) into .venv-bpy42 for the add-on tests"
+  rm -rf .venv-bpy42
+  NUMPY="$(.venv/bin/python -c 'import numpy; print(numpy.__version__)')"
+  if "$PY" -m venv .venv-bpy42 && .venv-bpy42/bin/python -m pip install -q "bpy==4.2.0" "numpy==$NUMPY"; then
+    MAIN_SP="$(.venv/bin/python -c 'import site; print(site.getsitepackages()[0])')"
+    OWN_SP="$(.venv-bpy42/bin/python -c 'import site; print(site.getsitepackages()[0])')"
+    echo "$MAIN_SP" > "$OWN_SP/zz_diffgrasp_venv.pth"
+    touch .venv-bpy42/.diffgrasp-bpy42
+  else
+    echo "[setup] bpy 4.2.0 could not be installed: the add-on tests run on bpy 5.0 only"
+    rm -rf .venv-bpy42
+  fi
+fi

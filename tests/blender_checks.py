@@ -16,7 +16,7 @@ bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default",
 MOD = "bl_ext.user_default.diffgrasp"
 scene_io = sys.modules[MOD + ".scene_io"]
 core = sys.modules[MOD + ".core_bridge"].core()
-R = {"runs": {}, "bad": {}}
+R = {"runs": {}, "bad": {}, "blender": bpy.app.version_string}
 
 
 def fresh(fps, fps_base=1.0):

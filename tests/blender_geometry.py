@@ -7,6 +7,7 @@ vertices (each hand's and both) to the evaluated object surface, and the deepest
 inside it. Then again with the left hand chosen, replacing the first character; then that
 character's exports and key reduction (tests/blender_export.py)."""
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -106,7 +107,7 @@ def summary(rows):
 
 rig = [o for o in bpy.data.objects if o.type == "ARMATURE"][0]
 rows = measure(rig)
-out = {"result": sorted(res), **summary(rows), "rows": rows}
+out = {"result": sorted(res), **summary(rows), "rows": rows, "blender": bpy.app.version_string}
 # the left hand chosen, the previous character replaced (bpy as a module runs operators' execute
 # only, even with INVOKE_DEFAULT: the panel's invoke, which copies the scene's settings, is not run)
 res2 = bpy.ops.diffgrasp.generate_grasp(object_name="Cup", model=model, candidates=2, hand="LEFT", replace=True)
@@ -130,4 +131,8 @@ out["retarget"] = blender_export.retarget_checks(rigs[0].name, need, hand_point,
 out["export"] = blender_export.run_checks(rigs[0].name, "Cup", Path(out_json).resolve().parent, measure, summary)
 with open(out_json, "w") as fh:
     json.dump(out, fh)
-print("DONE", out["held_share"], out["deepest_cm"], out["left"])
+print("DONE", out["held_share"], out["deepest_cm"], out["left"], flush=True)
+# bpy 4.2 as a Python module crashes while it shuts down after a glTF import (the file is written and
+# read back correctly before that): leave without the module's teardown
+sys.stderr.flush()
+os._exit(0)

@@ -14,6 +14,14 @@ from diffgrasp_core.body import smplx_format as fmt
 from .conftest import REPO
 
 
+# the Blender builds the end-to-end checks run on: bpy of the test environment (Blender 5.0), and
+# Blender 4.2 LTS where scripts/_env.sh set it up beside it (.venv-bpy42: bpy 4.2 first, then this
+# environment's packages)
+BLENDERS = {"5.0": sys.executable}
+if (REPO / ".venv-bpy42" / ".diffgrasp-bpy42").exists():
+    BLENDERS["4.2"] = str(REPO / ".venv-bpy42" / "bin" / "python")
+
+
 def built_extension(tmp):
     """Build the extension zip under tmp; the environment for a bpy subprocess using tmp's user folders."""
     sys.path.insert(0, str(REPO))
@@ -23,16 +31,18 @@ def built_extension(tmp):
     return zip_path, dict(os.environ, BLENDER_USER_RESOURCES=str(tmp / "user"), TMPDIR=str(tmp))
 
 
-@pytest.fixture(scope="module")
-def checks(tiny_model, tmp_path_factory):
+@pytest.fixture(scope="module", params=sorted(BLENDERS))
+def checks(request, tiny_model, tmp_path_factory):
     pytest.importorskip("bpy")
     tmp = tmp_path_factory.mktemp("blender")
     zip_path, env = built_extension(tmp)
     out = tmp / "checks.json"
-    r = subprocess.run([sys.executable, str(REPO / "tests" / "blender_checks.py"), str(zip_path), str(tiny_model),
-                        str(out)], env=env, capture_output=True, text=True, timeout=1200)
+    r = subprocess.run([BLENDERS[request.param], str(REPO / "tests" / "blender_checks.py"), str(zip_path),
+                        str(tiny_model), str(out)], env=env, capture_output=True, text=True, timeout=1200)
     assert r.returncode == 0 and "DONE" in r.stdout, r.stdout[-3000:] + r.stderr[-3000:]
-    return json.loads(out.read_text())
+    res = json.loads(out.read_text())
+    assert res.get("blender", "").startswith(request.param), res.get("blender")
+    return res
 
 
 def test_character_bones_keys_and_collection(checks):
@@ -261,8 +271,8 @@ def test_addon_enables_without_torch_and_says_so(tmp_path):
 BUNDLED = REPO / "models" / "diffgrasp_small" / "config.json"
 
 
-@pytest.fixture(scope="module")
-def bundled_geometry(tmp_path_factory):
+@pytest.fixture(scope="module", params=sorted(BLENDERS))
+def bundled_geometry(request, tmp_path_factory):
     """End to end with the bundled model, measured in Blender on the evaluated meshes (a
     mug-sized cylinder lifted, carried and put down at 30 fps; tests/blender_geometry.py)."""
     if not BUNDLED.is_file():
@@ -271,11 +281,12 @@ def bundled_geometry(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("geometry")
     zip_path, env = built_extension(tmp)
     out = tmp / "geometry.json"
-    r = subprocess.run([sys.executable, str(REPO / "tests" / "blender_geometry.py"), str(zip_path), str(out)],
+    r = subprocess.run([BLENDERS[request.param], str(REPO / "tests" / "blender_geometry.py"), str(zip_path), str(out)],
                        env=env, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0 and "DONE" in r.stdout, r.stdout[-3000:] + r.stderr[-3000:]
     res = json.loads(out.read_text())
     assert res["result"] == ["FINISHED"] and res["frames_needing_support"] > 60
+    assert res.get("blender", "").startswith(request.param), res.get("blender")
     return res
 
 
