@@ -19,6 +19,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from .body.model import BodyModel
@@ -440,15 +441,18 @@ def _hold_ratio(scene: Scene, sds: list, locals_: list) -> float:
     """The hold measure's held ratio (metrics.hold_frames, the metric's exact normals) of one
     candidate at 15 Hz: hand vertices' distances [(L, n_h)] and object-frame positions."""
     from .body.hand_parts import hand_parts
-    from .metrics import exact_near, exact_normals, hold_frames, need_hand_frames
+    from .metrics import FRAME_CHUNK, exact_near, exact_normals, hold_frames, need_hand_frames
 
     R = scene.obj_rot.double().numpy()
     need = need_hand_frames(R, scene.obj_transl.double().numpy())
     if not need.any():
         return 1.0
-    sds = [exact_near(d, p, scene.geom) for d, p in zip(sds, locals_)]  # contact in millimetres
-    hf = hold_frames(sds, locals_, hand_parts(scene.body), R, exact_normals(scene.geom))
-    return float(hf["held"][need].mean())
+    parts, nf, held = hand_parts(scene.body), exact_normals(scene.geom), []
+    for s in range(0, len(R), FRAME_CHUNK):  # per frame, measured in parts: memory bounded for long clips
+        sl = slice(s, s + FRAME_CHUNK)
+        sd = [exact_near(d[sl], p[sl], scene.geom) for d, p in zip(sds, locals_)]  # contact in millimetres
+        held.append(hold_frames(sd, [p[sl] for p in locals_], parts, R[sl], nf)["held"])
+    return float(np.concatenate(held)[need].mean())
 
 
 SCORE_CHUNK = 512  # frames skinned and measured at once by quick_scores

@@ -612,3 +612,37 @@ def test_cli_ctrl_c_exits_130_with_one_line_and_writes_nothing(tiny_model, box, 
     assert p.returncode == 130, err + rest
     assert "cancelled: nothing was written" in rest and "Traceback" not in rest
     assert not out.exists() and not [f for f in tmp_path.iterdir() if f.name.startswith(".o.npz")]
+
+
+def test_the_rankings_hold_ratio_is_measured_in_parts_with_the_same_result(monkeypatch):
+    """``sampling._hold_ratio`` measures a long clip in parts of ``metrics.FRAME_CHUNK`` frames
+    (bounded memory): each frame is judged on its own, in order, so the ratio is the same."""
+    from types import SimpleNamespace
+
+    import trimesh
+
+    from diffgrasp_core import metrics, sampling
+    from diffgrasp_core.body.model import load_body_model
+
+    T = 23
+    ang = np.linspace(0, 3.0, T)
+    R = torch.as_tensor(np.stack([axis_angle_to_matrix(torch.tensor([0.0, 0.0, float(a)])).numpy() for a in ang]))
+    t = torch.zeros(T, 3)
+    t[:, 2] = torch.linspace(0.8, 1.0, T)  # lifted: every frame needs a hand
+    m = trimesh.creation.box((0.05, 0.05, 0.05))
+    scene = SimpleNamespace(obj_rot=R, obj_transl=t, geom=object_from_arrays(m.vertices, m.faces),
+                            body=load_body_model())
+    seen = []
+
+    def fake_hold_frames(sds, locs, parts, Rk, nf):  # "held" where the object has turned past 90 degrees
+        seen.append(len(Rk))
+        return {"held": Rk[:, 0, 0] < 0.0}
+
+    monkeypatch.setattr(metrics, "hold_frames", fake_hold_frames)
+    sds = [np.ones((T, 4), np.float32), np.ones((T, 4), np.float32)]
+    locs = [np.zeros((T, 4, 3), np.float32), np.zeros((T, 4, 3), np.float32)]
+    whole = sampling._hold_ratio(scene, sds, locs)
+    assert seen == [T] and 0.2 < whole < 0.8
+    monkeypatch.setattr(metrics, "FRAME_CHUNK", 5)
+    seen.clear()
+    assert sampling._hold_ratio(scene, sds, locs) == whole and seen == [5, 5, 5, 5, 3]
