@@ -140,7 +140,9 @@ def main(argv=None) -> int:
             parts = spec.split(":")
             npz, mesh = parts[0], parts[1]
             tag = parts[2] if len(parts) > 2 else Path(npz).stem
-            rows.append(render_motion(npz, mesh, args.frames, args.res, Path(td), tag, at))
+            sub = Path(td) / f"m{k}"  # a folder per motion: two with the same label must not share files
+            sub.mkdir()
+            rows.append(render_motion(npz, mesh, args.frames, args.res, sub, tag, at))
         write_sheet(rows, args.out, height=1.75)
     return 0
 
