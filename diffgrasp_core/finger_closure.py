@@ -17,9 +17,9 @@ stop on it instead of passing through, and hands that go through it are not chos
 A grip, kept or found, whose wrist would leave its anatomical range over much of the segment (the
 arm solved onto it as the lock solves it, the elbow swung as ``grasp_lock.swivel_arms`` may:
 ``grasp_lock._wrist_cost``) is exchanged for another that holds with the wrist nearer its range
-(``HandCloser.within_range``): pinches near the hand ranked by both. A person turns the hand round the object to hold it
-comfortably; the network often holds a thing it turns with the wrist twisted past what a forearm
-allows.
+(``HandCloser.within_range``): pinches near the hand ranked by both. A person turns the hand
+round the object to hold it comfortably; the network often holds a thing it turns with the wrist
+twisted past what a forearm allows.
 """
 from __future__ import annotations
 
@@ -177,7 +177,7 @@ class HandCloser:
                     continue
                 cost = score + _rot_angle(R.T @ R0) + float(np.linalg.norm(t - t0)) / 0.05
                 if best is None or cost < best[0]:
-                    best = (cost, R, t, fingers, (wrist(R, t) > 0).mean())
+                    best = (cost, R, t, fingers)
 
         consider(self._pinch_grasps(h, R0, t0, obstacle, other, max_close=WRIST_CLOSE, wrist=wrist))
         if best is None:

@@ -299,14 +299,13 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
 
         arm_outs = outs
         if close is not None and arms is not None:  # the body the arms are solved from, for the wrist's range
-            arm_outs = {}
-            for h in (0, 1):
-                js, ts_ = [], []
-                for s in range(0, T, PLAN_CHUNK):
-                    o = body(arms[s:s + PLAN_CHUNK].float(), b, transl[s:s + PLAN_CHUNK].float(), vertices=hand_sets[h][:1])
-                    js.append(o.joints)
-                    ts_.append(o.transforms)
-                arm_outs[h] = BodyOutput(joints=torch.cat(js), vertices=None, transforms=torch.cat(ts_))
+            js, ts_ = [], []
+            for s in range(0, T, PLAN_CHUNK):  # joints only (one vertex): the same for both hands
+                o = body(arms[s:s + PLAN_CHUNK].float(), b, transl[s:s + PLAN_CHUNK].float(), vertices=hand_sets[0][:1])
+                js.append(o.joints)
+                ts_.append(o.transforms)
+            arm_out = BodyOutput(joints=torch.cat(js), vertices=None, transforms=torch.cat(ts_))
+            arm_outs = {0: arm_out, 1: arm_out}
             arm_rm = arms
         else:
             arm_rm = rotmats
