@@ -154,7 +154,7 @@ def read_motion_json(path: str | Path) -> dict:
     if unknown:
         raise RequestError(f"{p}: unknown key(s) {', '.join(sorted(unknown))}")
     ff = d.get("first_frame", 0)
-    if isinstance(ff, bool) or not isinstance(ff, (int, float)) or ff != int(ff):
+    if isinstance(ff, bool) or not isinstance(ff, (int, float)) or not math.isfinite(ff) or ff != int(ff):
         raise RequestError(f"{p}: first_frame must be a whole frame number, got {ff!r}")
     return d
 

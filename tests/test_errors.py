@@ -154,3 +154,16 @@ def test_saved_motion_is_readable_like_other_files(tmp_path):
     umask = os.umask(0)
     os.umask(umask)
     assert _umask() == umask
+
+
+def test_a_motion_file_with_an_infinite_first_frame_is_refused_in_one_line(tmp_path):
+    """``first_frame: Infinity`` (Python's json reads it) is not a whole frame number (it raised
+    OverflowError; found by the fuzz suite)."""
+    import json
+
+    from diffgrasp_core.api import RequestError, read_motion_json
+
+    p = tmp_path / "m.json"
+    p.write_text(json.dumps({"first_frame": float("inf"), "fps": 30, "keyframes": []}))
+    with pytest.raises(RequestError, match="first_frame must be a whole frame number"):
+        read_motion_json(p)
