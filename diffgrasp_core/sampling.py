@@ -437,22 +437,14 @@ class BaselineSampler(Sampler):
 
 
 # --- ranking candidates ---
-def _hold_ratio(scene: Scene, sds: list, locals_: list) -> float:
-    """The hold measure's held ratio (metrics.hold_frames, the metric's exact normals) of one
-    candidate at 15 Hz: hand vertices' distances [(L, n_h)] and object-frame positions."""
-    from .body.hand_parts import hand_parts
-    from .metrics import FRAME_CHUNK, exact_near, exact_normals, hold_frames, need_hand_frames
+def _held_frames(scene: Scene, sds: list, locals_: list, obj_rot: np.ndarray, parts, normals) -> np.ndarray:
+    """The hold measure's held frames (metrics.hold_frames, the metric's exact normals) of a part
+    of one candidate at 15 Hz: hand vertices' grid distances [(T, n_h)], object-frame positions
+    [(T, n_h, 3)] and the object's rotations (T, 3, 3)."""
+    from .metrics import exact_near, hold_frames
 
-    R = scene.obj_rot.double().numpy()
-    need = need_hand_frames(R, scene.obj_transl.double().numpy())
-    if not need.any():
-        return 1.0
-    parts, nf, held = hand_parts(scene.body), exact_normals(scene.geom), []
-    for s in range(0, len(R), FRAME_CHUNK):  # per frame, measured in parts: memory bounded for long clips
-        sl = slice(s, s + FRAME_CHUNK)
-        sd = [exact_near(d[sl], p[sl], scene.geom) for d, p in zip(sds, locals_)]  # contact in millimetres
-        held.append(hold_frames(sd, [p[sl] for p in locals_], parts, R[sl], nf)["held"])
-    return float(np.concatenate(held)[need].mean())
+    sd = [exact_near(d, p, scene.geom) for d, p in zip(sds, locals_)]  # contact in millimetres
+    return hold_frames(sd, locals_, parts, obj_rot, normals)["held"]
 
 
 SCORE_CHUNK = 512  # frames skinned and measured at once by quick_scores
@@ -463,7 +455,11 @@ def quick_scores(scene: Scene, res: SampleResult, cancel=None) -> list[dict]:
     penetration p95 (mm), support ratio, held ratio (the hold measure), in-grasp sliding (mm/s),
     floor depth (mm), the share of
     the frames to hold in which each hand holds (held_left, held_right; None without such
-    frames) and a score (lower is better) used to rank candidates."""
+    frames) and a score (lower is better) used to rank candidates. Measured in parts of
+    SCORE_CHUNK frames, keeping per-frame summaries only: memory bounded for long clips."""
+    from .body.hand_parts import hand_parts
+    from .metrics import exact_normals, need_hand_frames
+
     body, C = scene.body, res.transl.shape[0]
     ids = torch.cat([body.vertex_set("left_hand"), body.vertex_set("right_hand"), body.vertex_set("soles")])
     nl, nr = len(body.vertex_set("left_hand")), len(body.vertex_set("right_hand"))
@@ -476,39 +472,49 @@ def quick_scores(scene: Scene, res: SampleResult, cancel=None) -> list[dict]:
         moving[1:] = step | rot
         moving[:-1] |= moving[1:].clone()
     need = moving | (tt[:, 2] > tt[:, 2].min() + 0.01)
+    R64 = Rt.double().numpy()
+    need_hold = need_hand_frames(R64, tt.double().numpy())
+    parts, normals = hand_parts(body), exact_normals(scene.geom)
+    spans = ((0, nl), (nl, nl + nr))
     out = []
     for b in range(C):
-        check_cancel(cancel)
-        local, d, low = [], [], []
+        nearest = torch.empty(L, 2)  # per frame and hand: the nearest hand vertex's distance
+        low = torch.empty(L)  # per frame: the lowest sole vertex
+        held = np.zeros(L, bool)  # per frame: the hold measure's verdict
+        slide_sum, slide_n, prev = 0.0, 0, None  # sliding over consecutive touching frames (across parts too)
         with torch.no_grad():
-            for s in range(0, L, SCORE_CHUNK):  # in parts of the clip: memory bounded for long clips
+            for s in range(0, L, SCORE_CHUNK):
+                check_cancel(cancel)
                 e = min(L, s + SCORE_CHUNK)
                 v = body(res.rotmats[b, s:e], scene.betas[None], res.transl[b, s:e], vertices=ids).vertices
                 lc = torch.einsum("tji,tkj->tki", Rt[s:e], v - tt[s:e, None])
-                d.append(scene.sdf.query(lc))  # (frames, n)
-                local.append(lc[:, :nl + nr])
-                low.append(v[:, nl + nr:, 2].min(1).values)
-        local, d, low = torch.cat(local), torch.cat(d), torch.cat(low)
-        hands = [d[:, :nl], d[:, nl:nl + nr]]
-        deepest = torch.stack([(-h.min(1).values).clamp_min(0) for h in hands], 1) * 1000
-        near = torch.stack([h.min(1).values < 0.02 for h in hands], 1)
+                d = scene.sdf.query(lc)  # (frames, n)
+                hands = [d[:, lo:hi] for lo, hi in spans]
+                locs = [lc[:, lo:hi] for lo, hi in spans]
+                for h in range(2):
+                    nearest[s:e, h] = hands[h].min(1).values
+                    loc, touch = locs[h], hands[h] < 0.005
+                    if prev is not None:  # the pair across the part boundary
+                        loc, touch = torch.cat([prev[0][h], loc]), torch.cat([prev[1][h], touch])
+                    both = touch[1:] & touch[:-1]
+                    if both.any():
+                        step = (loc[1:] - loc[:-1]).norm(dim=-1)[both]
+                        slide_sum, slide_n = slide_sum + float(step.double().sum()), slide_n + int(step.numel())
+                prev = ([x[-1:] for x in locs], [x[-1:] < 0.005 for x in hands])
+                low[s:e] = v[:, nl + nr:, 2].min(1).values
+                if need_hold[s:e].any():
+                    held[s:e] = _held_frames(scene, [x.numpy() for x in hands], [x.numpy() for x in locs],
+                                             R64[s:e], parts, normals)
+        deepest = (-nearest).clamp_min(0) * 1000
+        near = nearest < 0.02
         pen = deepest[near] if near.any() else torch.zeros(1)
-        held_h = torch.stack([h.min(1).values < 0.015 for h in hands], 1)  # (L, 2)
-        held = held_h.any(1)
-        support = float(held[need].float().mean()) if need.any() else 1.0
+        held_h = nearest < 0.015  # (L, 2)
+        support = float(held_h.any(1)[need].float().mean()) if need.any() else 1.0
         share = held_h[need].float().mean(0).tolist() if need.any() else [None, None]  # nothing to hold
-        slide = []
-        for h, (lo, hi) in enumerate(((0, nl), (nl, nl + nr))):
-            loc = local[:, lo:hi]
-            touch = hands[h] < 0.005
-            both = touch[1:] & touch[:-1]
-            if both.any():
-                slide.append((loc[1:] - loc[:-1]).norm(dim=-1)[both])
-        sliding = float(torch.cat(slide).mean() * 1000 * FPS) if slide else 0.0
+        sliding = slide_sum / slide_n * 1000 * FPS if slide_n else 0.0
         floor = float((-low).clamp_min(0).mean() * 1000)
         p95 = float(torch.quantile(pen.float(), 0.95))
-        hold = _hold_ratio(scene, [hands[0].numpy(), hands[1].numpy()],  # float32 views (no copies)
-                           [local[:, :nl].numpy(), local[:, nl:nl + nr].numpy()])
+        hold = float(held[need_hold].mean()) if need_hold.any() else 1.0
         score = p95 + 50.0 * (1 - support) + 50.0 * (1 - hold) + 0.05 * sliding + floor
         out.append({"penetration_p95_mm": p95, "support_ratio": support, "hold_ratio": hold, "sliding_mm_s": sliding,
                     "floor_mm": floor, "held_left": share[0], "held_right": share[1], "score": score})

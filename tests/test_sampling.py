@@ -614,35 +614,37 @@ def test_cli_ctrl_c_exits_130_with_one_line_and_writes_nothing(tiny_model, box, 
     assert not out.exists() and not [f for f in tmp_path.iterdir() if f.name.startswith(".o.npz")]
 
 
-def test_the_rankings_hold_ratio_is_measured_in_parts_with_the_same_result(monkeypatch):
-    """``sampling._hold_ratio`` measures a long clip in parts of ``metrics.FRAME_CHUNK`` frames
-    (bounded memory): each frame is judged on its own, in order, so the ratio is the same."""
-    from types import SimpleNamespace
+def test_the_rankings_scores_are_measured_in_parts_with_the_same_result(tiny_model, box, monkeypatch):
+    """``sampling.quick_scores`` skins and measures a long clip in parts of ``SCORE_CHUNK`` frames
+    (bounded memory) keeping per-frame summaries: the scores are those of one part, sliding
+    included (its frame pairs across a part boundary count), and each part checks cancel."""
+    from diffgrasp_core import sampling
 
-    import trimesh
+    seen = {}
+    real = sampling.quick_scores
 
-    from diffgrasp_core import metrics, sampling
-    from diffgrasp_core.body.model import load_body_model
+    def capture(scene, res, cancel=None):
+        seen["args"] = (scene, res)
+        return real(scene, res, cancel)
 
-    T = 23
-    ang = np.linspace(0, 3.0, T)
-    R = torch.as_tensor(np.stack([axis_angle_to_matrix(torch.tensor([0.0, 0.0, float(a)])).numpy() for a in ang]))
-    t = torch.zeros(T, 3)
-    t[:, 2] = torch.linspace(0.8, 1.0, T)  # lifted: every frame needs a hand
-    m = trimesh.creation.box((0.05, 0.05, 0.05))
-    scene = SimpleNamespace(obj_rot=R, obj_transl=t, geom=object_from_arrays(m.vertices, m.faces),
-                            body=load_body_model())
-    seen = []
+    monkeypatch.setattr(api, "quick_scores", capture)
+    generate(request(tiny_model, box, seed=2, samples=2, model=None))  # the bundled model: hands that touch
+    scene, res = seen["args"]
+    L = res.transl.shape[1]
+    monkeypatch.setattr(sampling, "SCORE_CHUNK", 10 ** 6)
+    whole = real(scene, res)
+    assert any(s["sliding_mm_s"] > 0 for s in whole) and all(0 < s["hold_ratio"] <= 1 for s in whole)
+    monkeypatch.setattr(sampling, "SCORE_CHUNK", 7)
+    calls = []
 
-    def fake_hold_frames(sds, locs, parts, Rk, nf):  # "held" where the object has turned past 90 degrees
-        seen.append(len(Rk))
-        return {"held": Rk[:, 0, 0] < 0.0}
+    class Event:  # counts the cancel checks
+        def is_set(self):
+            calls.append(1)
+            return False
 
-    monkeypatch.setattr(metrics, "hold_frames", fake_hold_frames)
-    sds = [np.ones((T, 4), np.float32), np.ones((T, 4), np.float32)]
-    locs = [np.zeros((T, 4, 3), np.float32), np.zeros((T, 4, 3), np.float32)]
-    whole = sampling._hold_ratio(scene, sds, locs)
-    assert seen == [T] and 0.2 < whole < 0.8
-    monkeypatch.setattr(metrics, "FRAME_CHUNK", 5)
-    seen.clear()
-    assert sampling._hold_ratio(scene, sds, locs) == whole and seen == [5, 5, 5, 5, 3]
+    parts = real(scene, res, Event())
+    assert len(calls) >= 2 * (L // 7)
+    for w, p in zip(whole, parts):
+        assert w.keys() == p.keys()
+        for k in w:
+            assert w[k] == pytest.approx(p[k], rel=1e-5, abs=1e-6), k
