@@ -399,7 +399,11 @@ BUNDLED = REPO / "models" / "diffgrasp_small" / "config.json"
 @pytest.mark.skipif(not BUNDLED.is_file(), reason="no bundled model")
 def test_bundled_model_grasps_with_the_chosen_hand():
     """The example mug, lifted to the mouth: the chosen hand holds it (the body stands with the
-    mug on that side)."""
+    mug on that side), its wrist within range while the mug tips toward the face (keyed tipped
+    away from the face, the holding wrist was beyond its range in 15-43% of the frames, by up to
+    47 degrees)."""
+    from diffgrasp_core.body.joint_range import wrist_excess
+
     mot = api.read_motion_json(REPO / "examples" / "mug" / "MOTION.json")
     for hand, h in (("left", 0), ("right", 1)):
         m = generate(GraspRequest(fps=mot["fps"], keyframes=mot.get("keyframes"), matrices=mot.get("matrices"),
@@ -407,6 +411,8 @@ def test_bundled_model_grasps_with_the_chosen_hand():
                                   mesh_path=str(REPO / "examples" / "mug" / "mug.ply"), hand=hand))
         c = m.contact.mean(0)
         assert c[h] >= 0.8 and c[1 - h] <= 0.1, (hand, c)
+        ex = wrist_excess(axis_angle_to_matrix(torch.as_tensor(m.poses.reshape(-1, 55, 3))).numpy(), hand)
+        assert (ex > 0).mean() <= 0.05 and ex.max() <= 10.0, (hand, (ex > 0).mean(), ex.max())
 
 
 # --- CLI ---
