@@ -31,13 +31,13 @@ from .files import input_problem, npz_bytes, write_atomic
 from .guidance import check_cancel
 from .metrics import HELD_RATIO_OK, moving_frames
 from .representation import CanonicalFrame, GENDER_INDEX
+from .resources import shared
 from .rotations import matrix_to_axis_angle, matrix_to_quaternion, quaternion_to_matrix, slerp
 from . import grasp_lock
 from .sampling import FPS, SAMPLERS, BaselineSampler, Sampler, SamplerConfig, Scene, quick_scores
 
-REPO = Path(__file__).resolve().parents[1]
-DEFAULT_MODEL = REPO / "models" / "diffgrasp_small"
-DEFAULT_BASELINES = REPO / "models" / "baselines"  # OMOMO, -V2, -V3 (one folder per stage network)
+DEFAULT_MODEL = shared("models", "diffgrasp_small")
+DEFAULT_BASELINES = shared("models", "baselines")  # OMOMO, -V2, -V3 (one folder per stage network)
 MAX_EXTENT, MIN_EXTENT = 2.0, 0.01  # m
 REACH = 1.0  # m: farthest horizontal pelvis-to-object distance a standing body can grasp
 STAND_OFF = 0.5  # m: pelvis-to-object distance at the first grasp (the training data's)

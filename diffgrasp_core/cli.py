@@ -15,11 +15,9 @@ from .train import TrainError
 from .geometry import GeometryError
 from .guidance import Cancelled
 from .api import RequestError
+from .resources import CHECKOUT, shared
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-EXAMPLE = REPO / "examples" / "mug"
+EXAMPLE = shared("examples", "mug")
 
 
 def _cmd_demo(args) -> int:
@@ -58,7 +56,7 @@ def _cmd_demo(args) -> int:
     if importlib.util.find_spec("bpy") is None:
         print("[demo] bpy is not installed: skipping out/demo.blend (pip install bpy==5.0.1)")
         return 0
-    r = subprocess.run([sys.executable, str(REPO / "blender_addon" / "import_npz.py"), str(npz), "--object",
+    r = subprocess.run([sys.executable, str(shared("blender_addon", "import_npz.py")), str(npz), "--object",
                         str(EXAMPLE / "mug.ply"), "--out", str(out / "demo.blend"), "--table"],
                        capture_output=True, text=True)
     if r.returncode != 0:
@@ -321,7 +319,7 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--betas", default=None, help="comma-separated shape coefficients, e.g. 1.5,0,-1")
 
     d = sub.add_parser("demo", help="the main job: a grasp for the bundled mug example (out/demo.npz, .gif, .blend)")
-    d.add_argument("--out-dir", default=str(REPO / "out"))
+    d.add_argument("--out-dir", default="out")
     d.add_argument("--model", default=None, help="model folder (default: the bundled model)")
     d.add_argument("--samples", type=int, default=2, help="candidates; the most plausible is kept")
     d.add_argument("--seed", type=int, default=0)
@@ -333,7 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
     bp.set_defaults(func=_cmd_body_picture)
 
     bb = sub.add_parser("build-body", help="rebuild the free SMPL-X-format body from anny (about a minute)")
-    bb.add_argument("--out", default=str(REPO / "models" / "body" / "smplx" / "SMPLX_NEUTRAL.npz"))
+    bb.add_argument("--out", default=str(CHECKOUT / "models" / "body" / "smplx" / "SMPLX_NEUTRAL.npz"))
     bb.add_argument("--samples", type=int, default=256, help="phenotype samples for the shape PCA")
     bb.add_argument("--seed", type=int, default=0)
     bb.set_defaults(func=_cmd_build_body)

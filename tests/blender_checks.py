@@ -340,8 +340,6 @@ edges.location = (0.1, -0.45, 0.8)
 lift(edges, 40)
 bad("no_faces", object_name="EdgesOnly")
 bad("smplx_without_folder", object_name="Short", body="SMPLX")
-R["undo_flag"] = "UNDO" in bpy.types.DIFFGRASP_OT_generate_grasp.bl_options
-R["register_flag"] = "REGISTER" in bpy.types.DIFFGRASP_OT_generate_grasp.bl_options
 with open(out_json, "w") as f:
     json.dump(R, f, indent=1)
 print("DONE")

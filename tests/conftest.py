@@ -11,6 +11,21 @@ os.environ.setdefault("MPLCONFIGDIR", str(REPO / ".cache" / "matplotlib"))
 os.environ.pop("DIFFGRASP_SMPLX_DIR", None)
 
 FREE_BODY = REPO / "models" / "body" / "smplx" / "SMPLX_NEUTRAL.npz"
+# modules the test command installs (the dev extra): missing, their tests fail rather than skip
+REQUIRED = {m for m in os.environ.get("DIFFGRASP_TEST_REQUIRE", "").split(",") if m}
+
+
+def need(module: str):
+    """The module, imported; where it is not installed its test is skipped, unless the test
+    command requires it (``DIFFGRASP_TEST_REQUIRE``, set by scripts/test.sh): then it fails."""
+    if module in REQUIRED:
+        import importlib
+
+        try:
+            return importlib.import_module(module)
+        except ImportError as e:
+            pytest.fail(f"{module} is required by the test command and cannot be imported: {e}")
+    return pytest.importorskip(module)
 
 
 @pytest.fixture(scope="session")

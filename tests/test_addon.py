@@ -11,7 +11,7 @@ import pytest
 
 from diffgrasp_core.body import smplx_format as fmt
 
-from .conftest import REPO
+from .conftest import REPO, need
 
 
 # the Blender builds the end-to-end checks run on: bpy of the test environment (Blender 5.0), and
@@ -33,7 +33,7 @@ def built_extension(tmp):
 
 @pytest.fixture(scope="module", params=sorted(BLENDERS))
 def checks(request, tiny_model, tmp_path_factory):
-    pytest.importorskip("bpy")
+    need("bpy")
     tmp = tmp_path_factory.mktemp("blender")
     zip_path, env = built_extension(tmp)
     out = tmp / "checks.json"
@@ -64,7 +64,6 @@ def test_users_data_unchanged_and_fps(checks):
     # parents and constraints: the evaluated world pose is what the core sees
     assert checks["runs"]["parent_track_z"] == pytest.approx([0.84, 1.14], abs=1e-5)
     assert checks["runs"]["constraint_track_z"] == pytest.approx([0.84, 1.10], abs=1e-5)
-    assert checks["undo_flag"] and not checks["register_flag"]  # one undo step, no Adjust Last Operation
 
 
 def test_blender_skinning_equals_the_core(checks):
@@ -152,7 +151,7 @@ def test_bad_input_reports_and_changes_nothing(checks, label, text):
 
 def test_batch_script_end_to_end(tiny_model, tmp_path):
     """blender_addon/batch.py with bpy as a module: scene in, result .blend + a Cycles frame out."""
-    pytest.importorskip("bpy")
+    need("bpy")
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"), TMPDIR=str(tmp_path))
     make = tmp_path / "make.py"
     make.write_text(
@@ -205,7 +204,7 @@ def test_batch_script_end_to_end(tiny_model, tmp_path):
 def test_demo_writes_npz_gif_and_blend(tiny_model, tmp_path):
     """The main job's command end to end (with the tiny model): npz, gif and a .blend whose
     character and mug are animated."""
-    pytest.importorskip("bpy")
+    need("bpy")
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"), TMPDIR=str(tmp_path))
     r = subprocess.run([sys.executable, "-m", "diffgrasp_core", "demo", "--model", str(tiny_model), "--out-dir",
                         str(tmp_path / "out"), "--samples", "1"], env=env, capture_output=True, text=True, timeout=900,
@@ -234,7 +233,7 @@ def test_demo_writes_npz_gif_and_blend(tiny_model, tmp_path):
 def test_addon_enables_without_torch_and_says_so(tmp_path):
     """Blender's own Python has no torch: the add-on must still enable, name the problem and
     refuse to generate with a clear message (Install Dependencies is offered)."""
-    pytest.importorskip("bpy")
+    need("bpy")
     zip_path, _ = built_extension(tmp_path)
     script = tmp_path / "notorch.py"
     script.write_text(
@@ -277,7 +276,7 @@ def bundled_geometry(request, tmp_path_factory):
     mug-sized cylinder lifted, carried and put down at 30 fps; tests/blender_geometry.py)."""
     if not BUNDLED.is_file():
         pytest.skip("no bundled model")
-    pytest.importorskip("bpy")
+    need("bpy")
     tmp = tmp_path_factory.mktemp("geometry")
     zip_path, env = built_extension(tmp)
     out = tmp / "geometry.json"

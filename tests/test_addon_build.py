@@ -6,11 +6,11 @@ import textwrap
 
 import pytest
 
-from .conftest import REPO
+from .conftest import REPO, need
 
 
 def test_extension_builds_installs_and_enables(tmp_path):
-    pytest.importorskip("bpy")
+    need("bpy")
     sys.path.insert(0, str(REPO))
     import build_addon
 
@@ -35,7 +35,7 @@ def test_extension_builds_installs_and_enables(tmp_path):
 
 def test_offline_build_bundles_wheels_per_platform(tmp_path):
     """--wheels DIR: the wheels go into the zip under ./wheels, one zip per platform."""
-    pytest.importorskip("bpy")
+    need("bpy")
     import zipfile
 
     sys.path.insert(0, str(REPO))

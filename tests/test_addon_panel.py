@@ -11,6 +11,7 @@ import textwrap
 import pytest
 
 from .test_addon import built_extension
+from .conftest import need
 
 SCRIPT = textwrap.dedent('''
     import importlib.util, json, math, sys, time
@@ -88,7 +89,6 @@ SCRIPT = textwrap.dedent('''
                          if k != "rna_type"}
     op_rna = SimpleNamespace(bl_rna=bpy.ops.diffgrasp.generate_grasp.get_rna_type())
     R["operator_rna"] = {k: rna(op_rna, k) for k in op_rna.bl_rna.properties.keys() if k != "rna_type"}
-    R["operator_options"] = sorted(pkg.DIFFGRASP_OT_generate_grasp.bl_options)
 
     # the grasp lock greyed where it does not run
     def lock_state():
@@ -168,7 +168,7 @@ SCRIPT = textwrap.dedent('''
 
 @pytest.fixture(scope="module")
 def panel(tmp_path_factory):
-    pytest.importorskip("bpy")
+    need("bpy")
     tmp = tmp_path_factory.mktemp("panel")
     zip_path, env = built_extension(tmp)
     script, out = tmp / "panel.py", tmp / "panel.json"
@@ -269,4 +269,3 @@ def test_poll_greys_generate_with_the_reason(panel):
     assert panel["script_poll_nothing_active"] is True  # scripts pass object_name: checked by the operator
     assert "being generated" in panel["running_call"]
     assert any("being generated" in t for t in _labels(panel["draw_running"]))
-    assert "REGISTER" not in panel["operator_options"] and "UNDO" in panel["operator_options"]

@@ -5,11 +5,11 @@ import torch
 
 from diffgrasp_core.body.model import BodyModel, read_model_file
 
-from .conftest import FREE_BODY
+from .conftest import FREE_BODY, need
 
 
 def test_builder_small_run_matches_the_committed_body(tmp_path):
-    pytest.importorskip("anny")
+    need("anny")
     from diffgrasp_core.body.free_body import write_free_body
 
     out = write_free_body(tmp_path / "smplx" / "SMPLX_NEUTRAL.npz", n_samples=48, seed=1, progress=lambda *a: None)

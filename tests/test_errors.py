@@ -1,4 +1,5 @@
 """Bad body inputs give one clear line naming the file, what is wrong and what to do."""
+import os
 import subprocess
 import sys
 
@@ -112,24 +113,32 @@ def test_motion_json_first_frame_must_be_a_frame_number(tmp_path, value):
     assert read_motion_json(_motion_file(tmp_path, first_frame=-12))["first_frame"] == -12
 
 
-def test_cli_refuses_an_unwritable_output_before_generating(tmp_path, capsys):
-    """A folder named like the output, or a read-only folder: one line, exit 2, before any model
-    is loaded (the model path does not even exist)."""
-    import os
-
+def _unwritable_out_base(tmp_path):
     mot = _motion_file(tmp_path)
-    (tmp_path / "x.npz").mkdir()
-    base = ["generate", "--object", str(REPO / "examples" / "mug" / "mug.ply"), "--motion", str(mot),
+    return ["generate", "--object", str(REPO / "examples" / "mug" / "mug.ply"), "--motion", str(mot),
             "--model", str(tmp_path / "no_model")]
+
+
+def test_cli_refuses_an_unwritable_output_before_generating(tmp_path, capsys):
+    """A folder named like the output, or a place no one can write a file (/proc): one line,
+    exit 2, before any model is loaded (the model path does not even exist)."""
+    base = _unwritable_out_base(tmp_path)
+    (tmp_path / "x.npz").mkdir()
     assert main(base + ["--out", str(tmp_path / "x.npz")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: --out") and "is a folder" in err and "\n" not in err
+    assert main(base + ["--out", "/proc/diffgrasp_test.npz"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: --out") and "cannot be written" in err and "\n" not in err
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders: nothing to refuse")
+def test_cli_refuses_an_output_in_a_read_only_folder(tmp_path, capsys):
+    base = _unwritable_out_base(tmp_path)
     ro = tmp_path / "ro"
     ro.mkdir()
     os.chmod(ro, 0o555)
     try:
-        if os.access(ro, os.W_OK):  # root writes anywhere: nothing to refuse
-            pytest.skip("running as a user who can write into read-only folders")
         assert main(base + ["--out", str(ro / "sub" / "y.npz")]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("error: --out") and "cannot be written" in err and "\n" not in err

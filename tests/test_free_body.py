@@ -8,7 +8,7 @@ from diffgrasp_core import rotations as R
 from diffgrasp_core.body import poses
 from diffgrasp_core.body import smplx_format as fmt
 
-from .conftest import FREE_BODY
+from .conftest import FREE_BODY, need
 
 J = fmt.JOINT_INDEX
 
@@ -20,7 +20,7 @@ def _pose(body, aa, betas=None):
 
 
 def test_file_has_every_key_smplx_needs_and_loads_with_smplx():
-    smplx = pytest.importorskip("smplx")
+    smplx = need("smplx")
     npz = np.load(FREE_BODY)
     for k in fmt.REQUIRED_KEYS + fmt.SMPLX_EXTRA_KEYS:
         assert k in npz.files, k

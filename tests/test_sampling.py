@@ -476,9 +476,14 @@ def test_bf16_only_where_it_is_faster(tiny_model, monkeypatch):
     from diffgrasp_core.checkpoint import load_model
     from diffgrasp_core.sampling import bf16_is_faster
 
+    from diffgrasp_core import sampling
+
     m = load_model(tiny_model)
     assert FAST.bf16 is None  # the default decides by measurement
-    assert isinstance(bf16_is_faster(), bool)
+    monkeypatch.delenv("DIFFGRASP_BF16", raising=False)
+    for faster, dtype in ((True, torch.bfloat16), (False, torch.float32)):  # the measurement, cached per process
+        monkeypatch.setitem(sampling._BF16_FASTER, "v", faster)
+        assert bf16_is_faster() is faster and Sampler(m, FAST).dtype == dtype
     monkeypatch.setenv("DIFFGRASP_BF16", "0")
     assert Sampler(m, FAST).dtype == torch.float32
     monkeypatch.setenv("DIFFGRASP_BF16", "1")

@@ -6,9 +6,9 @@ import torch
 from diffgrasp_core import rotations as R
 from diffgrasp_core.body.model import BodyModel, read_model_file
 
-from .conftest import FREE_BODY
+from .conftest import FREE_BODY, need
 
-smplx = pytest.importorskip("smplx")
+smplx = need("smplx")
 
 
 def _smplx_forward(sm, pose, betas, transl):

@@ -17,10 +17,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..resources import shared
 from . import smplx_format as fmt
 
 ENV_VAR = "DIFFGRASP_SMPLX_DIR"
-BUNDLED_BODY_DIR = Path(__file__).resolve().parents[2] / "models" / "body"
+BUNDLED_BODY_DIR = shared("models", "body")
 
 
 class BodyModelError(ValueError):
