@@ -839,7 +839,7 @@ def _to_request_frames(res, i, scene, t15, times, frames, fps, R, t, betas, gend
         Rm[s:s + OUT_CHUNK], trm[s:s + OUT_CHUNK] = interpolate_poses(rm, tr, t15, times[s:s + OUT_CHUNK])
     notes = []
     if plan is not None:
-        lp_req = plan.at(t15, times)
+        lp_req = plan.at(t15, times).held_only()  # the held frames pinned exactly; ramps as locked at 15 Hz
         Rm_t, rep = grasp_lock.lock(body, torch.as_tensor(betas), torch.as_tensor(Rm), torch.as_tensor(trm),
                                     torch.as_tensor(R), torch.as_tensor(t), scene.sdf, lp_req, lean=lean,
                                     surface_points=scene.geom.surface_points, cancel=cancel)

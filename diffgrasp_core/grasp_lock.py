@@ -189,6 +189,13 @@ class LockPlan:
         near = np.where(np.abs(src_t[prev] - dst_t) < np.abs(src_t[near] - dst_t), prev, near)
         return LockPlan(w, self.rel_rot[near], self.rel_pos[near], self.fingers[near], {}, op)
 
+    def held_only(self) -> "LockPlan":
+        """The plan with only its fully held frames (weight 1) and no opening of the hands: for
+        locking again a motion this plan has locked (its ramps and opening are in it already;
+        applied twice, a ramp frame would be taken nearer the grip than planned)."""
+        w = (self.weight >= 1 - 1e-9).astype(np.float64)
+        return LockPlan(w, self.rel_rot, self.rel_pos, self.fingers, self.segments, None)
+
     def part(self, a: int, b: int) -> "LockPlan":
         """Frames a..b-1 of the plan (segments are not kept)."""
         return LockPlan(self.weight[a:b], self.rel_rot[a:b], self.rel_pos[a:b], self.fingers[a:b], {},
@@ -860,8 +867,9 @@ def _lean(body, betas, rotmats, transl, obj_rot, obj_transl, weight, lp, slack, 
     with torch.no_grad():
         out = body(rm.to(bdt), b, tr.to(bdt))
         P = out.joints.to(dt)
-    # only fully held frames lean (a ramp out of reach lets go instead: ``apply``)
-    full = W >= 1 - 1e-9
+    # held frames lean in full, the ramps onto and off a hold by their weight (the body leans in as
+    # the hand comes: a blended target out of reach straightened the arm)
+    full = W
     targets, reach, sh_ids = {}, {}, {}
     for h in (0, 1):
         _, s, e, w = CHAINS[h]
@@ -933,8 +941,12 @@ def apply(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: t
     rm, resid = _apply(body, betas, rotmats, transl, obj_rot, obj_transl, w, lp)
     released = [0, 0]
     released_mask = np.zeros(w.shape, bool)
-    if (resid > reach_tol).any():
-        keep = np.clip((2 * reach_tol - resid) / reach_tol, 0, 1)  # (T, 2)
+    # only a held wrist that cannot be reached lets go: a hand on its way in (the ramp) that falls
+    # short of its blended target lets go of nothing, and releasing it (widened and faded below)
+    # took the first frames of the hold with it
+    short = np.where(w >= 1 - 1e-9, resid, 0.0)
+    if (short > reach_tol).any():
+        keep = np.clip((2 * reach_tol - short) / reach_tol, 0, 1)  # (T, 2)
         keep = minimum_filter1d(keep, 5, axis=0, mode="nearest")  # widen the release by 2 frames
         keep = uniform_filter1d(keep, 5, axis=0, mode="nearest")  # and fade it in and out
         w2 = w * keep

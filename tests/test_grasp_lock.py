@@ -125,6 +125,67 @@ def test_lock_lets_go_where_the_arm_cannot_reach(scene):
     assert torch.allclose(out[20:, J["right_elbow"]], rm[20:, J["right_elbow"]], atol=1e-6)
 
 
+def test_a_hand_short_of_its_target_on_the_way_in_lets_go_of_no_held_frame(scene):
+    """Only a held wrist that cannot be reached lets go: where the ramp-in's blended target is out
+    of reach (the object far away until the hold begins) the held frames stay held in full (the
+    release, widened and faded, took the hold's first frames with it)."""
+    body, rm, tr, R, t, sdf, ids = scene
+    lp = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t, sdf, ids, support=0, shape_frames=0)
+    (a, z, _), = lp.segments[1]
+    assert a == 6 and 0 < lp.weight[a - 1, 1] < 1
+    t_far = t.clone()
+    t_far[:a, 1] -= 0.9  # 90 cm away in the ramp's frames
+    out, rep = grasp_lock.apply(body, torch.zeros(10), rm, tr, R, t_far, lp, lean_torso=False)
+    assert (rep["weight"][a:, 1] == 1).all() and rep["released_frames"] == [0, 0]
+    assert rep["residual_m"][1] < 0.01
+    hand = body.vertex_set("right_hand")
+    with torch.no_grad():
+        v = body(out[a:a + 3], torch.zeros(1, 10), tr[a:a + 3], vertices=hand).vertices
+    local = torch.einsum("tji,tkj->tki", R[a:a + 3], v - t_far[a:a + 3, None])
+    assert float(sdf.query(local).min(1).values.max()) < 0.01  # on the object from the hold's first frame
+
+
+def test_the_body_leans_in_as_the_hand_comes_where_the_ramp_is_out_of_reach(scene):
+    """The ramp onto a hold leans the torso by its weight: where the blended target is beyond the
+    arm (the object farther until the hold begins) the trunk bends toward it and the wrist comes
+    nearer its target than with the arm alone (only held frames leaned before: the arm went straight)."""
+    body, rm, tr, R, t, sdf, ids = scene
+    lp = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t, sdf, ids, support=0, shape_frames=0)
+    (a, z, _), = lp.segments[1]
+    t_far = t.clone()
+    t_far[:a, 1] -= 0.35
+    arm, rep_arm = grasp_lock.apply(body, torch.zeros(10), rm, tr, R, t_far, lp, lean_torso=False)
+    out, rep = grasp_lock.apply(body, torch.zeros(10), rm, tr, R, t_far, lp)
+    ramp = (lp.weight[:, 1] > 0) & (lp.weight[:, 1] < 1)
+    assert rep["leaned_frames"] > 0
+    spine = [fmt.JOINT_INDEX[j] for j in ("spine1", "spine2", "spine3")]
+    assert float((out[ramp][:, spine] - rm[ramp][:, spine]).abs().max()) > 1e-3
+
+    def wrist_gap(m):  # the wrist's distance from its blended target in the ramp's frames
+        _, resid = grasp_lock._apply(body, torch.zeros(10), m, tr, R, t_far, np.where(ramp[:, None], lp.weight, 0.0), lp)
+        return resid[ramp, 1]
+
+    assert wrist_gap(out[:, :, :, :]).max() < wrist_gap(arm).max()
+
+
+def test_locking_again_with_the_held_frames_only_leaves_the_ramps_as_locked(scene):
+    """The output frames are locked again with ``held_only``: the held frames are pinned exactly,
+    the ramps stay as the first lock made them (with the whole plan they were taken nearer the grip a
+    second time, the blend applied twice)."""
+    body, rm, tr, R, t, sdf, ids = scene
+    lp = grasp_lock.plan(body, torch.zeros(10), rm, tr, R, t, sdf, ids, support=0)
+    once, _ = grasp_lock.apply(body, torch.zeros(10), rm, tr, R, t, lp)
+    again, rep = grasp_lock.apply(body, torch.zeros(10), once, tr, R, t, lp.held_only())
+    twice, _ = grasp_lock.apply(body, torch.zeros(10), once, tr, R, t, lp)
+    ramp = (lp.weight[:, 1] > 0) & (lp.weight[:, 1] < 1)
+    held = lp.weight[:, 1] >= 1
+    assert ramp.any() and held.any() and lp.held_only().opening is None
+    assert torch.allclose(again[ramp], once[ramp].to(again.dtype), atol=1e-9)
+    assert float((twice[ramp] - once[ramp].to(twice.dtype)).abs().max()) > 1e-3
+    assert rep["residual_m"][1] < 1e-4  # the held frames exactly on the grip
+    assert torch.allclose(again[held], once[held].to(again.dtype), atol=1e-4)
+
+
 @pytest.fixture(scope="module")
 def box_sdf():
     """A 10 cm cube's SDF grid, centred at the origin."""

@@ -30,9 +30,13 @@ def test_wheel_installed_into_a_fresh_environment_runs_the_demo_from_another_fol
     site = Path(subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
                                capture_output=True, text=True, check=True).stdout.strip())
     (site / "deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
-    r = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-compile", "-q", "--prefix",
-                        str(env_dir), str(wheel)], capture_output=True, text=True)
+    # --ignore-installed: pip would otherwise uninstall the test environment's own (editable) copy first
+    r = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-compile", "--ignore-installed", "-q",
+                        "--prefix", str(env_dir), str(wheel)], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+    own = subprocess.run([sys.executable, "-c", "import diffgrasp_core; print(diffgrasp_core.__file__)"],
+                         capture_output=True, text=True, cwd=tmp_path)
+    assert own.returncode == 0 and Path(own.stdout.strip()).is_relative_to(REPO), own  # the test's own copy kept
     assert (env_dir / "share" / "diffgrasp" / "models" / "diffgrasp_small" / "config.json").is_file()
 
     elsewhere = tmp_path / "elsewhere"
