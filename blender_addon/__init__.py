@@ -6,6 +6,7 @@ extension) through core_bridge. Interactive runs are modal with the core on a wo
 cancels, progress in the status bar); in background mode the same operator runs synchronously."""
 from __future__ import annotations
 
+import importlib
 import threading
 import time
 from pathlib import Path
@@ -86,19 +87,10 @@ def lock_applies(s) -> bool:
     return s.quality == "FAST" and (s.guide_gs or s.guide_ho or s.guide_feet)
 
 
-HAND_ITEMS = [("AUTO", "Auto", "The model chooses, from where the object moves"),
-              ("LEFT", "Left", "Grasp with the left hand: the body stands with the object on its left "
-                               "(without a Stand at Empty)"),
-              ("RIGHT", "Right", "Grasp with the right hand: the body stands with the object on its right "
-                                 "(without a Stand at Empty)")]
 BODY_ITEMS = [("FREE", "Free body", "The bundled body (CC0, built from MakeHuman), in the SMPL-X format"),
               ("SMPLX", "SMPL-X files", "Your own SMPL-X body files (the folder set in the add-on preferences)")]
 GENDER_ITEMS = [("neutral", "Neutral", "SMPLX_NEUTRAL.npz"), ("male", "Male", "SMPLX_MALE.npz"),
                 ("female", "Female", "SMPLX_FEMALE.npz")]
-QUALITY_ITEMS = [("FAST", "Fast (50 steps)", "50 denoising steps, then the corrections and the hand lock (the "
-                                             "default)"),
-                 ("PAPER", "Paper (1000 steps)", "The authors' original sampler: about 8 times slower, no hand lock; "
-                                                 "to compare with the paper")]
 SHAPE_ITEMS = [("AVERAGE", "Average", "The average body"), ("TALL", "Tall", "Taller than average"),
                ("SHORT", "Short", "Shorter than average"), ("BROAD", "Broad", "A broader, heavier build"),
                ("SLIM", "Slim", "A slimmer build"), ("CUSTOM", "Custom", "Set the 10 shape values (Betas) yourself")]
@@ -111,22 +103,6 @@ TIPS = {  # tooltips shared by the panel's settings and the operator's propertie
              "second the build, the others finer proportions",
     "start_empty": "Optional Empty where the character stands at the first frame: its location places the hips, its "
                    "-Y axis (the way Blender's Front view looks) is the way the character faces",
-    "quality": "How long the generator works on the motion",
-    "guide_gs": "While a hand holds the object, keep the hand in the same place on it as the object moves, so the "
-                "grip does not drift or slide (bends the arms and upper body)",
-    "guide_ho": "Bring the holding hand's fingers and palm onto the object's surface, and push them out where they "
-                "sink into it",
-    "guide_feet": "Keep the character on the floor (z = 0): raises the body where a foot or any part sinks below it",
-    "lock_grasp": "Held hands move rigidly with the object (no sliding; the torso leans where the arm alone cannot "
-                  "reach). Only with Fast quality and at least one of the corrections above on",
-    "hand": "Which hand grasps the object (Auto: the model chooses, from where the object moves)",
-    "seed": "The random start of the generation: the same seed and settings give the same motion. Unpinned, it moves "
-            "on after each Generate so that each click gives a new variation",
-    "candidates": "Generate several and keep the most plausible (4: fewer dropped grasps, less penetration and "
-                  "sliding, about 3x the time)",
-    "max_minutes": "The longest motion generated without asking, in minutes: a longer one is refused with an "
-                   "estimate of the time it would take (about a minute of computing per minute of motion); raise "
-                   "this to generate it anyway",
     "replace": "Remove the characters generated earlier for this object once the new one is built (off: the new one "
                "is added beside them)",
 }
@@ -149,19 +125,9 @@ class DiffGraspSettings(bpy.types.PropertyGroup):
                                description=TIPS["betas"])
     start_empty: PointerProperty(name="Stand at", type=bpy.types.Object, description=TIPS["start_empty"],
                                  poll=lambda self, ob: ob.type == "EMPTY")
-    quality: EnumProperty(name="Quality", items=QUALITY_ITEMS, description=TIPS["quality"])
-    guide_gs: BoolProperty(name="Steady grip", default=True, description=TIPS["guide_gs"])
-    guide_ho: BoolProperty(name="Hands on the surface", default=True, description=TIPS["guide_ho"])
-    guide_feet: BoolProperty(name="Feet on the floor", default=True, description=TIPS["guide_feet"])
-    lock_grasp: BoolProperty(name="Lock hands to the object", default=True, description=TIPS["lock_grasp"])
-    hand: EnumProperty(name="Hand", items=HAND_ITEMS, description=TIPS["hand"])
-    seed: IntProperty(name="Seed", default=0, min=0, description=TIPS["seed"])
     pin_seed: BoolProperty(name="Pin seed", default=False,
                            description="Keep this seed for every Generate (to repeat a result, or change one setting "
                                        "and compare); off: each Generate uses the seed shown, then moves it on")
-    candidates: IntProperty(name="Candidates", default=1, min=1, max=16, description=TIPS["candidates"])
-    max_minutes: FloatProperty(name="Longest motion (min)", default=15.0, min=0.5, max=600.0, precision=1,
-                               description=TIPS["max_minutes"])
     replace: BoolProperty(name="Replace previous", default=False, description=TIPS["replace"])
     last_metrics: StringProperty(default="")
     last_seed: IntProperty(default=-1)  # the seed of the last result (-1: none yet)
@@ -224,8 +190,8 @@ def generate_blocker(context) -> str | None:
 
 
 def _settings_dict(op) -> dict:
-    keys = ("frame_start", "frame_end", "body", "gender", "quality", "guide_gs", "guide_ho", "guide_feet", "lock_grasp",
-            "seed", "candidates", "replace", "hand", "max_minutes")
+    opts = importlib.import_module(core_bridge._core_name() + ".options")
+    keys = ("frame_start", "frame_end", "body", "gender", "replace") + tuple(n for n, _, _ in opts.addon_properties())
     d = {k: getattr(op, k) for k in keys}
     d["betas"] = tuple(op.betas)
     return d
@@ -266,17 +232,6 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
     betas: FloatVectorProperty(name="Betas", size=10, default=(0.0,) * 10, description=TIPS["betas"])
     start_empty: StringProperty(name="Stand at Empty", description="Name of an Empty where the character stands at the "
                                                                    "first frame, facing its -Y axis (optional)")
-    quality: EnumProperty(name="Quality", items=QUALITY_ITEMS, description=TIPS["quality"])
-    guide_gs: BoolProperty(name="Steady grip", default=True, description=TIPS["guide_gs"])
-    guide_ho: BoolProperty(name="Hands on the surface", default=True, description=TIPS["guide_ho"])
-    guide_feet: BoolProperty(name="Feet on the floor", default=True, description=TIPS["guide_feet"])
-    lock_grasp: BoolProperty(name="Lock hands to the object", default=True, description=TIPS["lock_grasp"])
-    hand: EnumProperty(name="Hand", items=HAND_ITEMS, description=TIPS["hand"])
-    seed: IntProperty(name="Seed", default=0, min=0, description="The random seed (the same seed and settings give "
-                                                                 "the same motion)")
-    candidates: IntProperty(name="Candidates", default=1, min=1, max=16, description=TIPS["candidates"])
-    max_minutes: FloatProperty(name="Longest motion (min)", default=15.0, min=0.5, max=600.0, precision=1,
-                               description=TIPS["max_minutes"])
     replace: BoolProperty(name="Replace previous", default=False, description=TIPS["replace"])
     model: StringProperty(name="Model folder", default="", description="Empty: the bundled model")
     export_path: StringProperty(name="Export .npz", default="", subtype="FILE_PATH",
@@ -416,8 +371,8 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
             self.frame_start = self.frame_end = -1
         else:
             self.frame_start, self.frame_end = s.frame_start, s.frame_end
-        for k in ("body", "gender", "quality", "guide_gs", "guide_ho", "guide_feet", "lock_grasp", "seed", "candidates",
-                  "replace", "hand", "max_minutes"):
+        opts = importlib.import_module(core_bridge._core_name() + ".options")
+        for k in ("body", "gender", "replace") + tuple(n for n, _, _ in opts.addon_properties()):
             setattr(self, k, getattr(s, k))
         self.betas = s.betas
         self.start_empty = s.start_empty.name if s.start_empty else ""
@@ -925,7 +880,17 @@ classes = (DIFFGRASP_AP_preferences, DiffGraspSettings, DIFFGRASP_OT_generate_gr
            DIFFGRASP_OT_reduce_keys, DIFFGRASP_OT_retarget, DIFFGRASP_OT_write_bone_map, DIFFGRASP_PT_panel)
 
 
+def _with_settings(*owners) -> None:
+    """The generation settings (diffgrasp_core/options.py: one definition for the API, the CLI,
+    batch.py and here) as properties of the panel's settings and of the operator."""
+    opts = importlib.import_module(core_bridge._core_name() + ".options")
+    for cls in owners:
+        for name, kind, kw in opts.addon_properties():
+            cls.__annotations__[name] = getattr(bpy.props, kind)(**kw)
+
+
 def register():
+    _with_settings(DiffGraspSettings, DIFFGRASP_OT_generate_grasp)
     for cls in classes:
         bpy.utils.register_class(cls)
     bpy.types.Scene.diffgrasp = PointerProperty(type=DiffGraspSettings)

@@ -21,6 +21,22 @@ import sys
 from pathlib import Path
 
 
+def options():
+    """diffgrasp_core/options.py (pure Python), read before the add-on is enabled: the copy in the
+    extension, else the repository's."""
+    import importlib.util
+
+    here = Path(__file__).resolve().parent
+    for folder in (here / "diffgrasp_core", here.parent / "diffgrasp_core"):
+        if (folder / "options.py").is_file():
+            spec = importlib.util.spec_from_file_location("_diffgrasp_options", folder / "options.py")
+            mod = importlib.util.module_from_spec(spec)
+            sys.modules[spec.name] = mod  # dataclasses look their module up
+            spec.loader.exec_module(mod)
+            return mod
+    raise ImportError(f"diffgrasp_core/options.py not found beside {here}")
+
+
 def parse(argv: list[str]) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="batch.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("blend", nargs="?", default=None, help="scene to load (bpy module use; blender loads it itself)")
@@ -28,14 +44,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--out", required=True, help="where to save the resulting .blend")
     ap.add_argument("--frame-start", type=int, default=None, help="first frame (default: the object's animated range)")
     ap.add_argument("--frame-end", type=int, default=None, help="last frame (default: the object's animated range)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--candidates", type=int, default=1)
-    ap.add_argument("--max-minutes", type=float, default=15.0,
-                    help="the longest motion generated (longer: refused with a time estimate; default 15)")
-    ap.add_argument("--quality", choices=["FAST", "PAPER"], default="FAST")
-    ap.add_argument("--hand", type=str.upper, choices=["AUTO", "LEFT", "RIGHT"], default="AUTO",
-                    help="the hand to grasp with (AUTO: the model chooses)")
-    ap.add_argument("--no-lock", action="store_true", help="leave held hands as sampled (no grasp lock)")
+    options().add_batch_flags(ap)  # the add-on's generation settings (diffgrasp_core/options.py)
     ap.add_argument("--start-empty", default="", help="an Empty pinning the body's start")
     ap.add_argument("--model", default="", help="model folder (default: the bundled model)")
     ap.add_argument("--export-npz", default="", help="also write the motion as an SMPL-X .npz")
@@ -120,9 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     before = {o.as_pointer() for o in bpy.data.objects if o.get("diffgrasp_generated")}
     try:
         res = bpy.ops.diffgrasp.generate_grasp(
-            object_name=args.object, seed=args.seed, **rng,
-            candidates=args.candidates, max_minutes=args.max_minutes, quality=args.quality, lock_grasp=not args.no_lock,
-            hand=args.hand,
+            object_name=args.object, **rng,
+            **{name: getattr(args, name) for name, _, _ in options().addon_properties()},
             start_empty=args.start_empty, model=args.model, export_path=args.export_npz)
     except RuntimeError as e:  # the operator's ERROR report
         print(f"error: {str(e).strip().splitlines()[-1].removeprefix('Error: ')}", file=sys.stderr)

@@ -72,7 +72,7 @@ def core():
         try:
             mods = {k: importlib.import_module(f"{name}.{m}") for k, m in
                     (("api", "api"), ("fmt", "body.smplx_format"), ("rotations", "rotations"), ("guidance", "guidance"),
-                     ("body_model", "body.model"))}
+                     ("body_model", "body.model"), ("options", "options"))}
         except ImportError as e:
             raise MissingDependencies(f"the DiffGrasp core could not be imported ({e}): reinstall the extension") from e
     except MissingDependencies as e:
@@ -129,20 +129,18 @@ def make_request(c, track: dict, settings: dict):
     api = c.api
     betas = tuple(float(b) for b in settings.get("betas", ()))
     start = settings.get("start")
-    opts = {"guide_use_gs": bool(settings.get("guide_gs", True)), "guide_use_ho": bool(settings.get("guide_ho", True)),
-            "guide_use_feet": bool(settings.get("guide_feet", True))}
+    chosen = c.options.from_addon(settings)  # the generation settings (options.SETTINGS) by their add-on names
+    chosen["guidance"] = any(chosen.get(k, True) for k in ("guide_gs", "guide_ho", "guide_feet"))
+    if chosen.get("sampler") == "paper":
+        chosen["lock"] = None  # the lock belongs to the fast sampler; "Paper" stays the authors' sampler (no lock)
+    if not chosen.get("max_duration"):
+        chosen["max_duration"] = None
     return api.GraspRequest(
         fps=float(track["fps"]), matrices=track["matrices"], first_frame=int(track["frames"][0]),
         vertices=track["vertices"], faces=track["faces"], betas=betas, name=track.get("name", "object"),
         gender=settings.get("gender", "neutral") if settings.get("body") == "SMPLX" else "neutral",
         body_model=body_folder(c, settings),
-        model=settings.get("model") or None, start=start,
-        sampler="paper" if settings.get("quality") == "PAPER" else "fast",
-        guidance=any(opts.values()), samples=int(settings.get("candidates", 1)), seed=int(settings.get("seed", 0)),
-        max_duration=60.0 * float(settings["max_minutes"]) if settings.get("max_minutes") else None,
-        hand=str(settings.get("hand", "AUTO")).lower(),
-        # the lock belongs to the fast sampler; "Paper" stays the authors' sampler (no lock)
-        options={**opts, **({} if settings.get("quality") == "PAPER" else {"lock": bool(settings.get("lock_grasp", True))})})
+        model=settings.get("model") or None, start=start, **chosen)
 
 
 def character_data(c, motion, body_model_dir: str | None, gender: str) -> dict:

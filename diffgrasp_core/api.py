@@ -31,6 +31,8 @@ from .files import input_problem, npz_bytes, write_atomic
 from .guidance import check_cancel
 from .metrics import HELD_RATIO_OK, moving_frames
 from .representation import CanonicalFrame, GENDER_INDEX
+from .options import MAX_SEED, GenerationSettings, SettingError, config_overrides
+from .options import check as check_settings
 from .resources import shared
 from .rotations import matrix_to_axis_angle, matrix_to_quaternion, quaternion_to_matrix, slerp
 from . import grasp_lock
@@ -53,12 +55,13 @@ class RequestError(ValueError):
 
 
 @dataclass
-class GraspRequest:
+class GraspRequest(GenerationSettings):
     """What to generate for. Give the object as ``mesh`` (an ObjectGeometry) or ``mesh_path``
     (a mesh file) or ``vertices``/``faces`` arrays, in its local frame, metres. Give its motion
     as dense ``matrices`` (T, 4, 4) world poses, one per frame from ``first_frame``, or
     ``keyframes`` [{"frame", "location", "rotation_quaternion" (w, x, y, z)}] (location linear,
-    rotation slerp between keys)."""
+    rotation slerp between keys). The generation settings (seed, samples, sampler, hand, ...) are
+    the keyword-only fields of ``options.SETTINGS``."""
     fps: float
     matrices: np.ndarray | None = None
     keyframes: list | None = None
@@ -72,17 +75,10 @@ class GraspRequest:
     body_model: str | None = None  # folder with SMPLX_*.npz; None = the bundled free body
     model: str | None = None  # model folder; None = the bundled model
     start: tuple | None = None  # (x, y, heading radians from +x) pins the pelvis' start
-    sampler: str = "fast"  # "fast" or "paper"
-    steps: int | None = None  # overrides the sampler's step count
-    guidance: bool = True
-    samples: int = 1
-    seed: int = 0
     name: str = "object"  # for messages
-    options: dict = field(default_factory=dict)  # further SamplerConfig fields (guide_* for guidance)
+    # experts: further SamplerConfig fields by name (guide_* for its GuidanceConfig's), over the settings
+    options: dict = field(default_factory=dict)
     method: str = "diffgrasp"  # or a baseline: omomo, omomo-v2, omomo-v3 (``model`` = its folder)
-    hand: str = "auto"  # "left" or "right": the body stands so that hand is the nearer one, candidates
-    # holding with it rank first; "auto": the model chooses (from where the object moves)
-    max_duration: float | None = None  # s: longer motions are refused (None: MAX_DURATION)
 
 
 @dataclass
@@ -397,7 +393,6 @@ OUT_CHUNK = 4096  # output frames converted at once
 SECONDS_PER_CLIP_SECOND = 1.05  # compute per second of motion, one candidate, fast sampler, 2-core CPU (1 and 3 min measured)
 BODY_THROUGH_MM = 30.0  # a result whose object passes deeper than this through the body is warned about
 FLOOR_TOL = 0.03  # m: the object may dip this far below the floor (z = 0) before it is refused
-MAX_SEED = 2**63 - 1 - 64  # the candidates' seeds (seed + i, i < 64) fit a signed 64-bit integer
 
 
 def _is_int(v) -> bool:
@@ -425,15 +420,13 @@ def check_fields(req: GraspRequest) -> None:
         v = getattr(req, field_)
         raise RequestError(f"{field_} must be {must}, got {type(v).__name__} {v!r:.60}")
 
-    if not _is_int(req.samples) or not 1 <= req.samples <= 64:
-        bad("samples", "an integer in 1..64")
-    if not _is_int(req.seed) or not 0 <= req.seed <= MAX_SEED:
-        bad("seed", f"an integer in 0..{MAX_SEED}")
+    try:
+        check_settings(req)
+    except SettingError as e:
+        raise RequestError(str(e)) from e
     if not _is_int(req.first_frame):
         bad("first_frame", "a whole frame number")
-    if req.steps is not None and not _is_int(req.steps):
-        bad("steps", "an integer in 1..1000 (or None: the sampler's own)")
-    for name in ("gender", "sampler", "name", "method", "hand"):
+    for name in ("gender", "name", "method"):
         if not isinstance(getattr(req, name), str):
             bad(name, "a string")
     for name in ("mesh_path", "body_model", "model"):
@@ -449,9 +442,6 @@ def check_fields(req: GraspRequest) -> None:
         bad("betas", "a list of up to 10 numbers")
     if req.start is not None:
         _numbers(req.start, "start (x, y, heading radians from +x)", 3)
-    if req.max_duration is not None and (isinstance(req.max_duration, (bool, np.bool_))
-                                         or not isinstance(req.max_duration, numbers.Real) or not req.max_duration > 0):
-        bad("max_duration", "a positive number of seconds (or None)")
     if req.faces is not None:
         f = np.asarray(req.faces) if not isinstance(req.faces, (str, bytes)) else None
         if f is None or f.dtype.kind not in "iuf" or (f.dtype.kind == "f" and not np.all(np.isfinite(f) & (f == np.round(f)))):
@@ -460,17 +450,19 @@ def check_fields(req: GraspRequest) -> None:
 
 def sampler_config(req: GraspRequest, model: LoadedModel | None = None) -> SamplerConfig:
     """The request's sampler: a preset, the model's measured contact threshold, the options."""
-    if not isinstance(req.sampler, str) or req.sampler not in SAMPLERS:
-        raise RequestError(f"unknown sampler {req.sampler!r}: use one of {', '.join(SAMPLERS)}")
-    if not isinstance(req.guidance, (bool, np.bool_)):
-        raise RequestError(f"guidance must be True or False, got {req.guidance!r}")
-    cfg = SAMPLERS[req.sampler]
+    try:
+        check_settings(req)
+    except SettingError as e:
+        raise RequestError(str(e)) from e
+    cfg = SAMPLERS[req.sampler.lower()]
     kw = {}
     thr = ((model.config.get("guidance") or {}).get("contact_threshold") if model is not None else None)
     if thr is not None:
         kw["guide_contact_threshold"] = float(thr)
     if req.options is not None and not isinstance(req.options, dict):
         raise RequestError(f"options must be a dict of sampler settings, got {type(req.options).__name__}")
+    for k, v in config_overrides(req).items():  # the settings that tune the sampler
+        kw["guide_" + k[6:] if k.startswith("guide.") else k] = v
     kw.update(req.options or {})
     if req.steps is not None:
         kw["steps"] = req.steps

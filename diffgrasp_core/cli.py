@@ -15,6 +15,7 @@ from .train import TrainError
 from .geometry import GeometryError
 from .guidance import Cancelled
 from .api import RequestError
+from . import options
 from .resources import CHECKOUT, shared
 
 EXAMPLE = shared("examples", "mug")
@@ -178,14 +179,7 @@ def _request_from_args(args):
         gender=getattr(args, "gender", "neutral"), body_model=getattr(args, "body_model", None),
         model=getattr(args, "model", None),
         start=tuple(_parse_floats(args.start, "--start", 3)) if getattr(args, "start", None) else None,
-        sampler=getattr(args, "sampler", "fast"), steps=getattr(args, "steps", None),
-        guidance=not getattr(args, "no_guidance", False), samples=getattr(args, "samples", 1),
-        seed=getattr(args, "seed", 0), method=getattr(args, "method", "diffgrasp"), hand=getattr(args, "hand", "auto"),
-        max_duration=getattr(args, "max_duration", None),
-        options={**({"lock": False} if getattr(args, "no_lock", False) else {}),
-                 **({"lock_close": False} if getattr(args, "no_close", False) else {}),
-                 **({"look": False} if getattr(args, "no_look", False) else {}),
-                 **({"plant": False} if getattr(args, "no_plant", False) else {})})
+        method=getattr(args, "method", "diffgrasp"), **options.from_flags(args))
 
 
 def _check_writable(out: Path) -> None:
@@ -366,29 +360,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help='MOTION.json: {"fps": F, "keyframes": [{"frame", "location", "rotation_quaternion"}]} '
                          'or {"fps": F, "matrices": [4x4, ...]} (world, metres, z-up, floor 0)')
     ge.add_argument("--out", required=True, help="OUT.npz (more candidates: OUT_1.npz, ...)")
-    ge.add_argument("--seed", type=int, default=0)
-    ge.add_argument("--steps", type=int, default=None, help="diffusion steps (default: the sampler's)")
-    ge.add_argument("--sampler", choices=["fast", "paper"], default="fast",
-                    help="fast (default) or paper: the authors' 1000-step sampler with their guidance schedule")
-    ge.add_argument("--no-guidance", action="store_true", help="plain sampling, no reconstruction guidance")
-    ge.add_argument("--no-lock", action="store_true",
-                    help="leave held hands as sampled (by default they are locked to the object: no sliding; "
-                         "the torso leans where the arm alone cannot reach)")
-    ge.add_argument("--no-close", action="store_true",
-                    help="keep the network's fingers on a held object (by default a hand that does not hold it, "
-                         "by opposing contacts or a palm under it, is closed on it first)")
-    ge.add_argument("--no-look", action="store_true",
-                    help="leave the head as sampled (by default the neck and head turn toward the object while a "
-                         "hand reaches for it or handles it)")
-    ge.add_argument("--no-plant", action="store_true",
-                    help="leave the legs as sampled (by default a standing foot is held where it stands)")
-    ge.add_argument("--samples", type=int, default=1, help="candidates, ranked by plausibility (best -> OUT.npz)")
-    ge.add_argument("--max-duration", type=float, default=None, metavar="SECONDS",
-                    help="refuse motions longer than this (default 900 s: a 15-minute clip takes about 10 minutes "
-                         "per candidate on a 2-core CPU)")
-    ge.add_argument("--hand", type=str.lower, choices=["auto", "left", "right"], default="auto",
-                    help="the hand to grasp with: the body stands with the object on that side and candidates "
-                         "holding with it rank first (default auto: the model chooses)")
+    options.add_flags(ge)  # the generation settings (options.SETTINGS)
     ge.add_argument("--body-model", default=None,
                     help="folder with your SMPL-X files (default: $DIFFGRASP_SMPLX_DIR if set, else the free body)")
     ge.add_argument("--gender", default="neutral", help="neutral, male or female (with real SMPL-X files)")

@@ -214,10 +214,10 @@ run("negative_range", ob, 24, 61, frame_start=-20, frame_end=40)  # not the keye
 # the Paper quality is the authors' sampler: the add-on does not switch the grasp lock on for it
 req = sys.modules[MOD + ".core_bridge"].make_request(core, scene_io.read_object(bpy.context, ob, -20, 40),
                                                      {"quality": "PAPER", "lock_grasp": True})
-R["paper_options"] = sorted(req.options)
+R["paper_lock"] = req.lock
 req = sys.modules[MOD + ".core_bridge"].make_request(core, scene_io.read_object(bpy.context, ob, -20, 40),
                                                      {"quality": "FAST", "lock_grasp": True})
-R["fast_options"] = sorted(req.options)
+R["fast_lock"] = req.lock
 R["default_max_duration"] = req.max_duration  # the panel's "Longest motion" reaches the request
 req = sys.modules[MOD + ".core_bridge"].make_request(core, scene_io.read_object(bpy.context, ob, -20, 40),
                                                      {"quality": "FAST", "max_minutes": 40.0})

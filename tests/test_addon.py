@@ -132,7 +132,7 @@ def test_users_mode_negative_frames_and_paper_quality(checks):
     assert e["result"] == ["FINISHED"] and e["mode_after"] == "EDIT", e
     n = checks["runs"]["negative_range"]
     assert n["result"] == ["FINISHED"] and n["key_frames"] == list(range(-20, 41)), n.get("key_frames")
-    assert "lock" not in checks["paper_options"] and "lock" in checks["fast_options"]
+    assert checks["paper_lock"] is None and checks["fast_lock"] is True  # Paper: the sampler's own (no lock)
     # the panel's "Longest motion" (minutes) is the request's limit (seconds)
     assert checks["settings_max_minutes"] == 15.0 and checks["raised_max_duration"] == 2400.0
     assert checks["default_max_duration"] is None

@@ -195,6 +195,19 @@ def test_dependency_check_is_cheap_cached_and_redone_after_install(panel):
     assert panel["install_done"] == ["FINISHED"] and panel["status_after_install"] is None, panel["install_reports"]
 
 
+def test_the_generation_settings_are_the_options_schemas(panel):
+    """Every add-on setting of diffgrasp_core/options.py is a property of the panel's settings and
+    of the operator, with the schema's label and description (defined once)."""
+    from diffgrasp_core import options
+
+    st, op = panel["settings_rna"], panel["operator_rna"]
+    for name, kind, kw in options.addon_properties():
+        for where in (st, op):
+            assert where[name]["name"] == kw["name"] and where[name]["description"] == kw["description"], name
+        if kind == "EnumProperty":
+            assert st[name]["items"] == [list(i) for i in kw["items"]], name
+
+
 def test_labels_and_tooltips_say_what_they_do(panel):
     st, op = panel["settings_rna"], panel["operator_rna"]
     assert st["frame_start"]["name"] != st["start_empty"]["name"]
