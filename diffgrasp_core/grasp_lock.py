@@ -46,7 +46,7 @@ from .body import smplx_format as fmt
 from .body.hand_parts import hand_parts
 from .body.model import BodyModel, BodyOutput
 from .guidance import check_cancel
-from .metrics import exact_near, grid_normals, hand_holds_alone, moving_frames
+from .metrics import exact_near, grid_normals, hand_holds_alone, moving_frames, need_hand_frames
 from .rotations import axis_angle_to_matrix, matrix_to_quaternion, quaternion_to_matrix, rot_between, slerp
 
 J = fmt.JOINT_INDEX
@@ -379,6 +379,10 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
                      "rr": rr, "rp": rp, "ff": ff}
         if close is not None:
             done = _close_pairs(close, segs, st)
+            # frames where the object needs no hand (it rests): a segment only of those is not held
+            # where no grip clears the surface it rests on (below)
+            idle = ~need_hand_frames(Rt.double().numpy(), tt.double().numpy())
+            drop = set()
             for h in st:
                 o = 1 - h
                 for s_i, (a, z, k) in enumerate(segs[h]):
@@ -390,7 +394,10 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
                     got = close(h, a, z, k, st[h]["rot"][s_i], st[h]["pos"][s_i], st[h]["fing"][s_i], other,
                                 wrist=_wrist_cost(arm_outs[h], arm_rm, Rt, tt, h, a, z,
                                                   rest[CHAINS[h][3]] - rest[CHAINS[h][2]]))
-                    if got is None and (a, z) in st[h]["plain"]:  # nothing holds there: the anchor the lock takes without closing
+                    if got is None and idle[a:z + 1].all():  # a hand at a resting object, no grip clear of its
+                        # surface: not held (held, it sank through the table; free, it is lifted clear of it)
+                        drop.add((h, s_i))
+                    elif got is None and (a, z) in st[h]["plain"]:  # nothing holds there: the anchor the lock takes without closing
                         k0, sh0 = st[h]["plain"][(a, z)]
                         st[h]["rot"][s_i], st[h]["pos"][s_i], st[h]["fing"][s_i] = (st[h]["rr"][k0], st[h]["rp"][k0] + sh0,
                                                                                  st[h]["ff"][k0])
@@ -403,6 +410,14 @@ def plan(body: BodyModel, betas: torch.Tensor, rotmats: torch.Tensor, transl: to
                         if len(got) == 4:  # a new hand, held only in frames f..g: (rot, pos, fingers, ("span", f, g))
                             a2, z2 = max(a, int(got[3][1])), min(z, int(got[3][2]))
                             segs[h][s_i] = (a2, z2, k) if a2 <= z2 else (a, z, k)
+            for h in list(st):
+                keep = [i for i in range(len(segs[h])) if (h, i) not in drop]
+                if len(keep) < len(segs[h]):
+                    segs[h] = [segs[h][i] for i in keep]
+                    for key in ("rot", "pos", "fing"):
+                        st[h][key] = st[h][key][keep]
+                    if not keep:
+                        del st[h]
         for h in st:
             ss = [(a, z) for a, z, _ in segs[h]]
             # every frame takes the anchor of its nearest segment; weights 1 inside, ramps outside

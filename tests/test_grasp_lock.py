@@ -413,6 +413,29 @@ def test_a_hand_through_the_table_a_resting_object_stands_on_is_lifted_out(scene
     assert rep["lifted_frames"] == [0, 0] and torch.equal(out, rm)
 
 
+def test_a_hand_at_a_resting_object_with_no_grip_clear_of_the_table_is_not_held(scene):
+    """A segment where the object only rests (needs no hand) and the closure finds no grip clear
+    of the surface it stands on is not held: the hand keeps its own motion, which the surface pass
+    lifts clear of the table (held, it kept a grip 3 cm through the table top). Where a grip is
+    found (or the object moves) the segment is held as before."""
+    from diffgrasp_core.resting_surface import lift_clear
+
+    body, rm, tr, hand, low, R, t, sdf, g = _box_on_a_table_by_the_hand(scene, 0.05, 0.02)
+    ids = scene[6]
+    nothing = lambda h, a, z, k, rel_rot, rel_pos, fingers, other, wrist=None: None  # noqa: E731
+    keep = lambda h, a, z, k, rel_rot, rel_pos, fingers, other, wrist=None: "keep"  # noqa: E731
+    kept = grasp_lock.plan(body, torch.zeros(10), rm, tr, R.float(), t.float(), sdf, ids, support=0, close=keep)
+    assert kept.segments[1] and kept.weight[:, 1].max() == 1.0
+    free = grasp_lock.plan(body, torch.zeros(10), rm, tr, R.float(), t.float(), sdf, ids, support=0, close=nothing)
+    assert free.segments[1] == [] and free.weight[:, 1].max() == 0.0
+    out, rep = lift_clear(body, torch.zeros(10), rm, tr, R.float(), t.float(), sdf, g.surface_points, free.weight)
+    assert rep["lifted_frames"][1] == rm.shape[0]  # the free hand is lifted out of the table
+    t2 = t.clone()
+    t2[10:, 2] += torch.linspace(0.0, 0.2, len(t2) - 10, dtype=t2.dtype)  # lifted: it needs a hand
+    held = grasp_lock.plan(body, torch.zeros(10), rm, tr, R.float(), t2.float(), sdf, ids, support=0, close=nothing)
+    assert held.segments[1]  # the plain anchor, as before
+
+
 def test_a_hand_lifted_nearer_the_object_is_lifted_again_until_clear(scene):
     """A table 6 cm above the hand's lowest vertex, the box 9 cm beside the hand: one lift brings
     fingertips that were beyond the table's known extent into it, still below its top (one pass
