@@ -644,19 +644,11 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
     g, origin_shift, betas, gender, hand = p.geom, p.origin_shift, p.betas, p.gender, p.hand
     x, y, heading = p.placement
     warnings = list(p.warnings)
-    baseline = get_baseline(req.model, req.method) if req.method != "diffgrasp" else None
-    model = get_model(req.model) if baseline is None else next(iter(baseline.values()))
-    cfg = sampler_config(req, model)
-    body = get_body(req.body_model, gender)
-    trained_genders = model.config.get("genders", ["neutral"])
-    ident_gender = gender if gender in trained_genders else "neutral"
-    if ident_gender != gender and baseline is None:
-        warnings.append(f"the model was trained on {', '.join(trained_genders)} bodies only: its identity input "
-                        f"is set to neutral (the {gender} body is still used for skinning and guidance)")
+    baseline, model, cfg, body, ident_gender = _load(req, gender, warnings)
     walk = p.walk
     R_world, t_world = R, t
     if walk is not None:  # everything up to the world's motion in the frame that walks with the body
-        from . import locomotion, walking
+        from . import locomotion
 
         locomotion.plan_walk(walk, body, betas)
         R15, tr15 = walk.to_carrier(R15, tr15, t15)
@@ -679,34 +671,7 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
     res = sampler.sample(scene, seeds, progress=lambda f, s: report(0.05 + 0.85 * f, s), cancel=cancel)
     timings.update({f"sample_{k}": v for k, v in res.timings.items()})
     timings["sample"] = time.perf_counter() - t1
-    plans = [None] * len(seeds)
-    if cfg.reach_in and baseline is None:
-        from .posture import reach_pass
-
-        report(0.9, "reach in")
-        t1 = time.perf_counter()
-        reach_pass(scene, res, cancel)
-        timings["reach"] = time.perf_counter() - t1
-    if cfg.lock and cfg.guidance and baseline is None:
-        report(0.9, "grasp lock")
-        t1 = time.perf_counter()
-        plans = grasp_lock.lock_result(scene, res, cancel, settle_gap=cfg.lock_settle, support=cfg.lock_support,
-                                           lean=cfg.lock_lean, close_fingers=cfg.lock_close, upright=cfg.upright)
-        timings["lock"] = time.perf_counter() - t1
-    if cfg.look and baseline is None:
-        from .posture import look_pass
-
-        report(0.9, "gaze")
-        t1 = time.perf_counter()
-        look_pass(scene, res, cancel)
-        timings["look"] = time.perf_counter() - t1
-    if cfg.plant and baseline is None:
-        from .posture import plant_pass
-
-        report(0.9, "feet")
-        t1 = time.perf_counter()
-        plant_pass(scene, res, cancel)
-        timings["plant"] = time.perf_counter() - t1
+    plans = _post_process(scene, res, cfg, report, timings, cancel) if baseline is None else [None] * len(seeds)
     report(0.9, "ranking")
     t1 = time.perf_counter()
     scores = quick_scores(scene, res, cancel)
@@ -723,25 +688,89 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
     if walk is not None:
         report(0.92, "walking")
         t1 = time.perf_counter()
-        J0 = body.rest_joints(torch.as_tensor(betas, dtype=body.v_template.dtype)[None])[0, 0].double().numpy()
-        for m in motions:
-            check_cancel(cancel)
-            poses, m.trans = walk.body_to_world(m.poses.reshape(len(times), -1, 3), m.trans, J0, times)
-            poses, _ = walking.walk_legs(body, betas, poses, m.trans, walk, times)
-            poses, _ = walking.walk_upper(body, betas, poses, m.trans, walk, times, R_world, t_world, sdf)
-            m.poses = poses.reshape(len(times), -1)
-            m.object_poses[:, :3, :3], m.object_poses[:, :3, 3] = R_world, t_world
+        _walk_to_world(motions, walk, body, betas, times, R_world, t_world, sdf, cancel)
         timings["walk"] = time.perf_counter() - t1
     report(0.93, "metrics")
     t1 = time.perf_counter()
     best = motions[0]
     best.metrics = motion_metrics(body, best, g, sdf, every=max(1, int(round(req.fps / FPS))), cancel=cancel)
     timings["metrics"] = time.perf_counter() - t1
+    _result_warnings(best, req, hand, missed, len(seeds))
+    if origin_shift is not None:  # back to the user's own object frame
+        for m in motions:
+            m.object_poses = m.object_poses.copy()
+            m.object_poses[:, :3, 3] -= m.object_poses[:, :3, :3] @ origin_shift
+    timings["total"] = time.perf_counter() - t_start
+    best.timings = timings
+    best.alternatives = motions[1:]
+    report(1.0, "done")
+    return best
+
+
+def _load(req: GraspRequest, gender: str, warnings: list):
+    """The model (or a baseline's stage networks), the sampler's settings and the body; the
+    gender the model's identity input takes (warned about where it is not the body's)."""
+    baseline = get_baseline(req.model, req.method) if req.method != "diffgrasp" else None
+    model = get_model(req.model) if baseline is None else next(iter(baseline.values()))
+    cfg = sampler_config(req, model)
+    body = get_body(req.body_model, gender)
+    trained_genders = model.config.get("genders", ["neutral"])
+    ident_gender = gender if gender in trained_genders else "neutral"
+    if ident_gender != gender and baseline is None:
+        warnings.append(f"the model was trained on {', '.join(trained_genders)} bodies only: its identity input "
+                        f"is set to neutral (the {gender} body is still used for skinning and guidance)")
+    return baseline, model, cfg, body, ident_gender
+
+
+def _post_process(scene: Scene, res, cfg: SamplerConfig, report, timings: dict, cancel) -> list:
+    """The steps after sampling, in order, each where its setting has it on: the reach from a
+    stance, the grasp lock (with the finger closure, the upright trunk and the mouth), the gaze,
+    the planted feet. Returns each candidate's lock plan (None without the lock). A new step is
+    added to this table."""
+    from .posture import look_pass, plant_pass, reach_pass
+
+    plans = [None] * res.transl.shape[0]
+
+    def lock(scene, res, cancel):
+        plans[:] = grasp_lock.lock_result(scene, res, cancel, settle_gap=cfg.lock_settle, support=cfg.lock_support,
+                                          lean=cfg.lock_lean, close_fingers=cfg.lock_close, upright=cfg.upright)
+
+    steps = (("reach in", "reach", cfg.reach_in, reach_pass),
+             ("grasp lock", "lock", cfg.lock and cfg.guidance, lock),
+             ("gaze", "look", cfg.look, look_pass),
+             ("feet", "plant", cfg.plant, plant_pass))
+    for label, key, on, step in steps:
+        if on:
+            report(0.9, label)
+            t1 = time.perf_counter()
+            step(scene, res, cancel)
+            timings[key] = time.perf_counter() - t1
+    return plans
+
+
+def _walk_to_world(motions: list, walk, body, betas, times, R_world, t_world, sdf, cancel) -> None:
+    """Motions made in the frame that walks with the body, back in the world: the legs step, the
+    free arm swings, the head looks ahead (``walking``), the object's own poses."""
+    from . import walking
+
+    J0 = body.rest_joints(torch.as_tensor(betas, dtype=body.v_template.dtype)[None])[0, 0].double().numpy()
+    for m in motions:
+        check_cancel(cancel)
+        poses, m.trans = walk.body_to_world(m.poses.reshape(len(times), -1, 3), m.trans, J0, times)
+        poses, _ = walking.walk_legs(body, betas, poses, m.trans, walk, times)
+        poses, _ = walking.walk_upper(body, betas, poses, m.trans, walk, times, R_world, t_world, sdf)
+        m.poses = poses.reshape(len(times), -1)
+        m.object_poses[:, :3, :3], m.object_poses[:, :3, 3] = R_world, t_world
+
+
+def _result_warnings(best: GraspMotion, req: GraspRequest, hand: str, missed: bool, n: int) -> None:
+    """Warnings on the returned motion from its metrics: the chosen hand not holding, hands that
+    touch without holding, no hand holding, the object through the body."""
     if missed:
         how = (f"the start is pinned, so the body is not moved: pin it with the object on the body's {hand} "
                "side, or try more candidates (samples)" if req.start is not None
                else "try more candidates (samples) or another seed")
-        best.warnings.append(f"the {hand} hand was asked for, but no candidate of {len(seeds)} holds the object with "
+        best.warnings.append(f"the {hand} hand was asked for, but no candidate of {n} holds the object with "
                              f"it alone in most of the frames where it moves or is lifted (it holds too little, or "
                              f"the other hand also holds in more than {OTHER_HAND_SHARE:.0%} of them): {how}")
     hold = best.metrics.get("hold_ratio", 1.0)
@@ -758,15 +787,6 @@ def _generate(req: GraspRequest, progress=None, cancel: threading.Event | None =
         best.warnings.append(f"the object passes up to {through:.0f} mm through the body (not the hands): its path "
                              "goes where the body stands or the object is too large to hold clear of it; move the "
                              "path away from the body, or pin a start (start / --start) farther from it")
-    if origin_shift is not None:  # back to the user's own object frame
-        for m in motions:
-            m.object_poses = m.object_poses.copy()
-            m.object_poses[:, :3, 3] -= m.object_poses[:, :3, :3] @ origin_shift
-    timings["total"] = time.perf_counter() - t_start
-    best.timings = timings
-    best.alternatives = motions[1:]
-    report(1.0, "done")
-    return best
 
 
 def _recentred(g: ObjectGeometry, R: np.ndarray, t: np.ndarray):
