@@ -458,22 +458,17 @@ def quick_scores(scene: Scene, res: SampleResult, cancel=None) -> list[dict]:
     frames) and a score (lower is better) used to rank candidates. Measured in parts of
     SCORE_CHUNK frames, keeping per-frame summaries only: memory bounded for long clips."""
     from .body.hand_parts import hand_parts
-    from .metrics import exact_normals, need_hand_frames
+    from .metrics import exact_normals, moving_frames, need_hand_frames
 
     body, C = scene.body, res.transl.shape[0]
     ids = torch.cat([body.vertex_set("left_hand"), body.vertex_set("right_hand"), body.vertex_set("soles")])
     nl, nr = len(body.vertex_set("left_hand")), len(body.vertex_set("right_hand"))
     Rt, tt = scene.obj_rot, scene.obj_transl
     L = res.transl.shape[1]
-    moving = torch.zeros(L, dtype=torch.bool)
-    if L > 1:
-        step = (tt[1:] - tt[:-1]).norm(dim=-1) > 1e-4
-        rot = (torch.einsum("tii->t", Rt[1:] @ Rt[:-1].transpose(1, 2)) - 3).abs() > 1e-5
-        moving[1:] = step | rot
-        moving[:-1] |= moving[1:].clone()
-    need = moving | (tt[:, 2] > tt[:, 2].min() + 0.01)
-    R64 = Rt.double().numpy()
-    need_hold = need_hand_frames(R64, tt.double().numpy())
+    R64, t64 = Rt.double().numpy(), tt.double().numpy()
+    # support: frames where the object moves or is above its lowest, as the plausibility metrics count them
+    need = torch.as_tensor(moving_frames(R64, t64) | (t64[:, 2] > t64[:, 2].min() + 0.01))
+    need_hold = need_hand_frames(R64, t64)
     parts, normals = hand_parts(body), exact_normals(scene.geom)
     spans = ((0, nl), (nl, nl + nr))
     out = []
