@@ -6,7 +6,6 @@ extension) through core_bridge. Interactive runs are modal with the core on a wo
 cancels, progress in the status bar); in background mode the same operator runs synchronously."""
 from __future__ import annotations
 
-import importlib
 import threading
 import time
 from pathlib import Path
@@ -190,7 +189,7 @@ def generate_blocker(context) -> str | None:
 
 
 def _settings_dict(op) -> dict:
-    opts = importlib.import_module(core_bridge._core_name() + ".options")
+    opts = core_bridge.options()
     keys = ("frame_start", "frame_end", "body", "gender", "replace") + tuple(n for n, _, _ in opts.addon_properties())
     d = {k: getattr(op, k) for k in keys}
     d["betas"] = tuple(op.betas)
@@ -371,7 +370,7 @@ class DIFFGRASP_OT_generate_grasp(bpy.types.Operator):
             self.frame_start = self.frame_end = -1
         else:
             self.frame_start, self.frame_end = s.frame_start, s.frame_end
-        opts = importlib.import_module(core_bridge._core_name() + ".options")
+        opts = core_bridge.options()
         for k in ("body", "gender", "replace") + tuple(n for n, _, _ in opts.addon_properties()):
             setattr(self, k, getattr(s, k))
         self.betas = s.betas
@@ -883,7 +882,7 @@ classes = (DIFFGRASP_AP_preferences, DiffGraspSettings, DIFFGRASP_OT_generate_gr
 def _with_settings(*owners) -> None:
     """The generation settings (diffgrasp_core/options.py: one definition for the API, the CLI,
     batch.py and here) as properties of the panel's settings and of the operator."""
-    opts = importlib.import_module(core_bridge._core_name() + ".options")
+    opts = core_bridge.options()
     for cls in owners:
         for name, kind, kw in opts.addon_properties():
             cls.__annotations__[name] = getattr(bpy.props, kind)(**kw)

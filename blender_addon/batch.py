@@ -16,14 +16,16 @@ Bezier keys within MM of every joint (the exact action kept); ``--export`` write
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
 import sys
 from pathlib import Path
 
 
+@functools.cache
 def options():
     """diffgrasp_core/options.py (pure Python), read before the add-on is enabled: the copy in the
-    extension, else the repository's."""
+    extension, else the repository's (read once)."""
     import importlib.util
 
     here = Path(__file__).resolve().parent

@@ -51,6 +51,12 @@ def _missing(what: str) -> str:
             "add-on preferences")
 
 
+def options():
+    """The core's generation settings (``options.py``: pure Python, importable before the core's
+    dependencies are installed)."""
+    return importlib.import_module(f"{_core_name()}.options")
+
+
 def core():
     """The diffgrasp_core package: the copy bundled in the extension, else an installed one.
     Imports torch (about a second the first time): call it from operators, never from draw()."""

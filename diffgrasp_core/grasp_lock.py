@@ -882,9 +882,6 @@ def _lean(body, betas, rotmats, transl, obj_rot, obj_transl, weight, lp, slack, 
     with torch.no_grad():
         out = body(rm.to(bdt), b, tr.to(bdt))
         P = out.joints.to(dt)
-    # held frames lean in full, the ramps onto and off a hold by their weight (the body leans in as
-    # the hand comes: a blended target out of reach straightened the arm)
-    full = W
     targets, reach, sh_ids = {}, {}, {}
     for h in (0, 1):
         _, s, e, w = CHAINS[h]
@@ -894,11 +891,13 @@ def _lean(body, betas, rotmats, transl, obj_rot, obj_transl, weight, lp, slack, 
         reach[h] = float((rest[e] - rest[s]).norm() + (rest[w] - rest[e]).norm()) - slack
         sh_ids[h] = s
 
+    # each frame's shortfall by its lock weight: held frames lean in full, the ramps onto and off a
+    # hold by their weight (the body leans in as the hand comes; a ramp out of reach straightened the arm)
     def shortfall(r, sl=slice(None)):
         joints, _ = body.forward_kinematics(r[:, :n], rest)
         joints = joints + tr[sl, None]
         return torch.stack([((targets[h][sl] - joints[:, sh_ids[h]]).norm(dim=-1) - reach[h]).clamp_min(0)
-                            * full[sl, h] for h in (0, 1)], 1)  # (frames, 2)
+                            * W[sl, h] for h in (0, 1)], 1)  # (frames, 2)
 
     with torch.no_grad():
         s0 = shortfall(rm)

@@ -45,7 +45,9 @@ class Setting:
     config: str | None = None  # the SamplerConfig field it sets ("guide.x": a field of its GuidanceConfig)
     addon: str | None = None  # its name in the add-on and in batch.py (None: not there)
     addon_default: object = None  # the add-on's default where the request's is None
+    metavar: str | None = None  # the CLI's name for its value
     addon_unit: float = 1.0  # request units per add-on unit (60: the add-on counts minutes)
+    addon_label: str | None = None  # the add-on's label, where it differs (its unit)
     addon_low: float | None = None  # the add-on's lower end, where it differs
     addon_high: float | None = None  # the add-on's upper end, where it differs
 
@@ -106,8 +108,8 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("max_duration", float, None, "Longest motion",
             "the longest motion generated, in seconds (the add-on: minutes); a longer one is refused with an estimate "
             "of the time it would take (about a minute of computing per minute of motion on a 2-core CPU; default "
-            "15 minutes)", low=0.0, optional=True, flag="--max-duration", addon="max_minutes", addon_default=15.0,
-            addon_unit=60.0, addon_low=0.5, addon_high=600.0),
+            "15 minutes)", low=0.0, optional=True, flag="--max-duration", metavar="SECONDS", addon="max_minutes",
+            addon_default=15.0, addon_unit=60.0, addon_label="Longest motion (min)", addon_low=0.5, addon_high=600.0),
 )
 BY_NAME = {s.name: s for s in SETTINGS}
 
@@ -200,7 +202,7 @@ def add_flags(parser: argparse.ArgumentParser, settings=SETTINGS) -> None:
                                 default=s.default, help=f"{s.help} (default {s.default})")
         else:
             parser.add_argument(s.cli_flag, dest=dest, type=s.kind, default=s.default,
-                                metavar="SECONDS" if s.name == "max_duration" else None,
+                                metavar=s.metavar,
                                 help=s.help + ("" if s.default is None else f" (default {s.default})"))
 
 
@@ -238,8 +240,7 @@ def addon_properties(settings=SETTINGS) -> list[tuple[str, str, dict]]:
                 kw["max"] = int(min(hi, 2**31 - 1))
             out.append((s.addon, "IntProperty", kw))
         else:
-            unit = " (min)" if s.addon_unit == 60.0 else ""
-            kw = {"name": s.label + unit, "default": float(default), "description": desc, "precision": 1}
+            kw = {"name": s.addon_label or s.label, "default": float(default), "description": desc, "precision": 1}
             lo = s.addon_low if s.addon_low is not None else s.low
             if lo is not None:
                 kw["min"] = float(lo)
